@@ -53,8 +53,8 @@ class DemoConfig:
     study_heights_m: tuple[float, ...] = (1.5, 2.0, 2.5, 3.0)
     study_rigs: tuple[str, ...] = ("front", "side_pair")
     study_step_m: float = 0.5
-    rgb_width: int = 320  # the shipped detector's input size: larger frames would be shrunk to it
-    rgb_height: int = 240
+    rgb_width: int = 640  # the size the shipped detector learnt rendered fruit at (seen at 2x, below)
+    rgb_height: int = 480
     # Counting tracks fruit from frame to frame: boxes of a few pixels must move less than their size
     # between frames, hence a slow flight and a higher frame rate than the suite's 5 Hz.
     rgb_rate_hz: float = 15.0
@@ -64,6 +64,7 @@ class DemoConfig:
     detector: str = "model"  # "model" (models/fruit.onnx or `model`) or "ideal" (the renderer's boxes)
     model: str | None = None
     conf_threshold: float = 0.25
+    detector_upscale: float = 2.0  # frames are detected at twice their size: fruit are 5-15 px
     mqtt: str | None = None  # HOST[:PORT]
     vehicle_id: str = "demo"
     quick: bool = False
@@ -391,13 +392,14 @@ def count(
         flight.detections = ideal_detections(frame_truth)
         detector["model"] = "the renderer's fruit boxes (FruitTruth), score 0.9"
     else:
-        from actors.detector.yolo import DetectorConfig, YoloDetector
-        from canopy.commands.detect import default_model
+        from canopy.commands.detect import default_model, flight_detector
 
         model = Path(cfg.model) if cfg.model else default_model()
-        yolo = YoloDetector(DetectorConfig(model, conf_threshold=cfg.conf_threshold))
+        yolo = flight_detector(
+            model, cfg.conf_threshold, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale
+        )
         flight.detections = run_detector(flight, yolo.detect, progress)
-        detector.update(model=str(model), conf_threshold=cfg.conf_threshold)
+        detector.update(model=str(model), conf_threshold=cfg.conf_threshold, input_hw=list(yolo.input_hw))
     detect_s = time.perf_counter() - t1
     detector.update(detection_quality(flight.detections, frame_truth))
 

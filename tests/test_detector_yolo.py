@@ -274,6 +274,17 @@ def test_wrong_input_shape(tmp_path):
         YoloDetector(DetectorConfig(tmp_path / "gray.onnx"))
 
 
+def test_another_input_size_needs_a_dynamic_model(tmp_path):
+    model = make_yolo_onnx(tmp_path / "fixed.onnx", imgsz=96)
+    assert YoloDetector(DetectorConfig(model, imgsz=96)).input_hw == (96, 96)
+    with pytest.raises(
+        ModelError, match=r"fixed\.onnx: input is fixed at \[96, 96\]; imgsz 192 needs a model"
+    ):
+        YoloDetector(DetectorConfig(model, imgsz=192))
+    with pytest.raises(ValueError, match="imgsz must be in"):
+        DetectorConfig(model, imgsz=8)
+
+
 def test_config_rejects_bad_threshold():
     with pytest.raises(ValueError, match="conf_threshold must be in"):
         DetectorConfig("x.onnx", conf_threshold=1.5)

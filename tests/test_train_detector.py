@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from canopy.cli import main as cli
-from canopy.train.data import APPLE_DATA, Augment, YoloDataset, load_spec, photo_id
+from canopy.train.data import APPLE_DATA, Augment, DataError, YoloDataset, load_spec, photo_id
 from canopy.train.loss import LossWeights, assign, box_iou_pairwise, ciou
 from canopy.train.model import Detector, ModelConfig, anchor_points, build
 
@@ -120,6 +120,23 @@ def test_augmented_boxes_follow_the_pixels(tmp_path):
     )
 
 
+def test_a_scaled_entry_is_seen_at_its_scale(tmp_path):
+    data = _square_dataset(tmp_path / "d")
+    data.write_text("path: .\ntrain: [images, {path: images, scale: 2}]\nnames: [fruit]\n")
+    spec = load_spec(data)
+    n = len(spec.images("train")) // 2
+    assert spec.image_scales("train") == [1.0] * n + [2.0] * n
+    ds = YoloDataset(spec.images("train"), 1, 160, seed=0, scales=spec.image_scales("train"))
+    img1, _, b1 = ds.sample(0)
+    img2, _, b2 = ds.sample(n)  # the same image at twice the size: every box twice as large
+    assert img1.shape == (160, 160, 3) and img2.shape == (320, 320, 3)
+    np.testing.assert_allclose(b2[:, 2:] - b2[:, :2], 2 * (b1[:, 2:] - b1[:, :2]), atol=1.0)
+    for bad in ("{path: images, scale: zero}", "{path: images, scale: 20}", "{scale: 2}"):
+        data.write_text(f"path: .\ntrain: [{bad}]\nnames: [fruit]\n")
+        with pytest.raises(DataError, match="train"):
+            load_spec(data)
+
+
 def test_photo_id_groups_crops_of_one_photo():
     assert photo_id(Path("/d/applebbch81/images/DSC_1048_17kv1r22k_10.jpg")) == "applebbch81/DSC_1048"
     assert photo_id(Path("/d/synth/images/train/row2_s1_000003.png")) == "synth/row2_s1"
@@ -220,3 +237,24 @@ def test_fine_tune_from_the_shipped_model_and_export(tmp_path):
 
     det = YoloDetector(DetectorConfig(out / "best.onnx"))
     assert det.input_hw == (160, 160) and det.names == {0: "fruit"}
+
+
+def test_dynamic_export_runs_at_other_sizes_like_torch(tmp_path):
+    """A dynamic export keeps its trained size as the default and runs upsampled frames as torch does."""
+    from actors.detector.yolo import DetectorConfig, YoloDetector
+    from canopy.train.export import export_onnx, load_checkpoint, model_from_checkpoint
+
+    ckpt = load_checkpoint(REPO / "models" / "fruit.pt")
+    path = export_onnx(ckpt, tmp_path / "dyn.onnx", imgsz=160, dynamic=True)
+    assert YoloDetector(DetectorConfig(path)).input_hw == (160, 160)
+    det = YoloDetector(DetectorConfig(path, imgsz=320))
+    blob, lb = det.preprocess(np.zeros((120, 160, 3), np.uint8))
+    assert blob.shape == (1, 3, 256, 320) and lb.scale_x == pytest.approx(
+        2.0
+    )  # stride-aligned, no square pad
+    model = model_from_checkpoint(ckpt)
+    model.export_mode = True
+    x = torch.rand(1, 3, 256, 320, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        ref = model(x).numpy()
+    np.testing.assert_allclose(det.infer(x.numpy()), ref, atol=1e-2 * max(1.0, float(np.abs(ref).max())))

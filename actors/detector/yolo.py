@@ -34,6 +34,9 @@ class DetectorConfig:
     agnostic_nms: bool = False  # True: one NMS across classes
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     intra_op_threads: int = 0  # 0: onnxruntime's default
+    # Input side to letterbox to (None: the model's `imgsz`). Small fruit are found better in an
+    # upsampled frame; a size other than the model's needs a model exported with dynamic height/width.
+    imgsz: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("conf_threshold", "iou_threshold"):
@@ -42,6 +45,13 @@ class DetectorConfig:
                 raise ValueError(f"detector config: {name} must be in [0, 1], got {v}")
         if self.max_detections < 1:
             raise ValueError(f"detector config: max_detections must be >= 1, got {self.max_detections}")
+        if self.imgsz is not None and not 32 <= self.imgsz <= 4096:
+            raise ValueError(f"detector config: imgsz must be in [32, 4096] pixels, got {self.imgsz}")
+
+
+def scaled_size(imgsz: int, scale: float, stride: int = 32) -> int:
+    """The input side for an image seen at `scale` times `imgsz`, a multiple of the model's stride."""
+    return max(stride, int(round(imgsz * scale / stride)) * stride)
 
 
 @dataclass(frozen=True)
@@ -220,7 +230,15 @@ class YoloDetector:
             raise ModelError(
                 f"detector model {path}: input is {shape} but metadata imgsz is {imgsz}; expected them equal"
             )
-        self.input_hw = (int(imgsz[0]), int(imgsz[1]))
+        self.model_hw = (int(imgsz[0]), int(imgsz[1]))
+        self.input_hw = self.model_hw
+        if config.imgsz is not None and config.imgsz != max(self.model_hw):
+            if not self.dynamic:
+                raise ModelError(
+                    f"detector model {path}: input is fixed at {shape[2:]}; imgsz {config.imgsz} needs a "
+                    "model exported with dynamic height and width"
+                )
+            self.input_hw = (config.imgsz, config.imgsz)
         if self.input_hw[0] % self.stride or self.input_hw[1] % self.stride:
             raise ModelError(
                 f"detector model {path}: input size {self.input_hw} is not a multiple of stride {self.stride}"

@@ -31,6 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fruit-radius-m", type=float, default=0.04, help="typical fruit radius (default 0.04 m)")
     p.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold")
     p.add_argument(
+        "--upscale",
+        type=float,
+        default=2.0,
+        help="the detector sees each frame at this multiple of its size (default 2: small fruit)",
+    )
+    p.add_argument(
         "--redetect", action="store_true", help="run the detector even if detections were recorded"
     )
     p.set_defaults(func=main)
@@ -69,14 +75,12 @@ def main(args: argparse.Namespace) -> int:
 
     detect = None
     if flight.detections is None or args.redetect or args.model is not None:
-        from actors.detector.yolo import DetectorConfig, ModelError, YoloDetector
-        from canopy.commands.detect import default_model
+        from canopy.commands.detect import flight_detector
 
-        try:
-            detector = YoloDetector(DetectorConfig(args.model or default_model(), conf_threshold=args.conf))
-        except (ModelError, ValueError) as exc:
-            raise UsageError(str(exc)) from None
-        detect = detector.detect
+        side = max(
+            (max(c.intrinsics.width, c.intrinsics.height) for c in flight.cameras.values()), default=640
+        )
+        detect = flight_detector(args.model, args.conf, side, args.upscale).detect
         flight.detections = None
 
     config = CountConfig(fruit_radius_m=args.fruit_radius_m)

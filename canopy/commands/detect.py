@@ -21,6 +21,23 @@ def default_model() -> Path:
     return DEFAULT_MODEL
 
 
+def flight_detector(model: Path | None, conf: float, frame_px: int, upscale: float):
+    """The detector for a flight's frames (long side `frame_px`), each seen at `upscale` times its size:
+    fruit at alley range are 5-15 px in a 640 x 480 frame; the default model learnt rendered frames at 2x."""
+    from actors.detector.yolo import DetectorConfig, ModelError, YoloDetector, scaled_size
+
+    if not 0.25 <= upscale <= 4:
+        raise UsageError(f"--upscale {upscale}: expected a factor in [0.25, 4]")
+    try:
+        return YoloDetector(
+            DetectorConfig(
+                model or default_model(), conf_threshold=conf, imgsz=scaled_size(frame_px, upscale)
+            )
+        )
+    except (ModelError, ValueError) as exc:
+        raise UsageError(str(exc)) from None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "detect",
@@ -34,6 +51,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--conf", type=float, default=0.25, help="confidence threshold (default 0.25)")
     p.add_argument("--iou", type=float, default=0.45, help="NMS IoU threshold (default 0.45)")
     p.add_argument("--classes", type=int, nargs="*", help="keep only these class ids")
+    p.add_argument(
+        "--imgsz",
+        type=int,
+        help="input side to letterbox to (default: the model's; another size needs a dynamic model)",
+    )
     p.add_argument("--provider", action="append", help="onnxruntime execution provider (default CPU)")
     p.set_defaults(func=main)
 
@@ -52,6 +74,7 @@ def main(args: argparse.Namespace) -> int:
             iou_threshold=args.iou,
             classes=tuple(args.classes) if args.classes else None,
             providers=tuple(args.provider or ["CPUExecutionProvider"]),
+            imgsz=args.imgsz,
         )
         detector = YoloDetector(config)
     except (ModelError, ValueError) as exc:

@@ -50,7 +50,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         spec = load_spec(args.data)
         images = spec.images(args.split)
-        m = evaluate_onnx(model, images, spec.names, args.conf)
+        m = evaluate_onnx(model, images, spec.names, args.conf, scales=spec.image_scales(args.split))
     except (DataError, ModelError, ValueError) as exc:
         raise UsageError(str(exc)) from exc
     plot = args.plot or (args.json.with_suffix(".png") if args.json else Path("pr_curve.png"))

@@ -2,8 +2,11 @@
 
 A data.yaml names `path` (the root, relative to the yaml), `train` and `val` (a folder of images, a
 .txt list of image paths, or a list of either, so several datasets train at once) and `names` (a
-dict {id: name} or a list). Labels sit beside the images with `images` replaced by `labels` in the
-path and a .txt suffix: one `class cx cy w h` row per box, normalised to the image size.
+dict {id: name} or a list). An entry may also be a mapping `{path: ..., scale: S}`: its images are
+seen at S times the input size, as the detector will see them (our extension of the layout: rendered
+flight frames hold 5-15 px fruit and are detected at twice their size, real photos at theirs).
+Labels sit beside the images with `images` replaced by `labels` in the path and a .txt suffix: one
+`class cx cy w h` row per box, normalised to the image size.
 
 Every random draw comes from a numpy Generator seeded from (seed, epoch, sample index), so a run is
 the same for a seed whatever the number of loader workers.
@@ -19,6 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import yaml
+
+from actors.detector.yolo import scaled_size
 
 # The real apple photos beside the repository (../shared/data/applebbch81), or $CANOPY_APPLE_DATA.
 APPLE_DATA = Path(
@@ -39,6 +44,7 @@ class DataSpec:
     yaml_path: Path
     names: dict[int, str]
     splits: dict[str, list[Path]]  # split name -> image paths
+    scales: dict[str, list[float]]  # split name -> the scale of each image (1 unless its entry says)
 
     def images(self, split: str) -> list[Path]:
         if split not in self.splits:
@@ -46,6 +52,10 @@ class DataSpec:
                 f"{self.yaml_path}: no `{split}` split; it has {', '.join(self.splits) or 'none'}"
             )
         return self.splits[split]
+
+    def image_scales(self, split: str) -> list[float]:
+        self.images(split)
+        return self.scales[split]
 
 
 def _names(raw, where: Path) -> dict[int, str]:
@@ -95,13 +105,36 @@ def load_spec(yaml_path: str | os.PathLike) -> DataSpec:
         raise DataError(f"{yp}: missing `names` (class names)")
     root = Path(raw.get("path") or ".")
     root = root if root.is_absolute() else (yp.parent / root)
-    splits = {}
+    splits, scales = {}, {}
     for key in ("train", "val", "test"):
         if raw.get(key) is None:
             continue
         entries = raw[key] if isinstance(raw[key], list) else [raw[key]]
-        splits[key] = [img for e in entries for img in _collect(str(e), root, yp, key)]
-    return DataSpec(yp, _names(raw["names"], yp), splits)
+        splits[key], scales[key] = [], []
+        for e in entries:
+            path, scale = _entry(e, yp, key)
+            found = _collect(path, root, yp, key)
+            splits[key] += found
+            scales[key] += [scale] * len(found)
+    return DataSpec(yp, _names(raw["names"], yp), splits, scales)
+
+
+def _entry(e, where: Path, key: str) -> tuple[str, float]:
+    """A split entry: a path, or {path, scale}."""
+    if not isinstance(e, dict):
+        return str(e), 1.0
+    if "path" not in e or set(e) - {"path", "scale"}:
+        raise DataError(f"{where}: `{key}` entry {e!r} must be a path or a mapping with `path` and `scale`")
+    try:
+        scale = float(e.get("scale", 1.0))
+    except (TypeError, ValueError):
+        scale = 0.0
+    if not 0.1 <= scale <= 8.0:
+        raise DataError(
+            f"{where}: `{key}` entry {e['path']!r}: scale must be a number in [0.1, 8], "
+            f"got {e.get('scale')!r}"
+        )
+    return str(e["path"]), scale
 
 
 def label_path(image: Path) -> Path:
@@ -214,14 +247,19 @@ class YoloDataset:
         crop: int | None = None,
         cache: bool = False,
         no_mosaic_from: int | None = None,
+        scales: list[float] | None = None,
     ):
         """`imgsz` sets the scale (an image's long side maps to imgsz, as at inference); `crop` is the
         side of the training sample cut at that scale (default imgsz: smaller crops cost less CPU and
-        keep the fruit at their inference size). Keys given to `__getitem__` encode the epoch:
-        key = epoch * len + index, so persistent loader workers need no shared state."""
+        keep the fruit at their inference size); `scales` multiplies imgsz per image (see the module
+        docstring). Keys given to `__getitem__` encode the epoch: key = epoch * len + index, so
+        persistent loader workers need no shared state."""
         if not images:
             raise DataError("the split holds no images")
         self.images = list(images)
+        self.scales = list(scales) if scales is not None else [1.0] * len(self.images)
+        if len(self.scales) != len(self.images):
+            raise DataError(f"{len(self.scales)} scales for {len(self.images)} images")
         self.labels = [read_labels(p, nc) for p in self.images]
         self.imgsz = imgsz
         self.crop = crop or imgsz
@@ -241,17 +279,17 @@ class YoloDataset:
         img = read_image(self.images[i])
         if self.cache:
             h, w = img.shape[:2]
-            r = 2 * self.imgsz / max(h, w)
+            r = 2 * self.imgsz * self.scales[i] / max(h, w)
             if r < 1:
                 img = cv2.resize(img, (round(w * r), round(h * r)), interpolation=cv2.INTER_AREA)
             self._cache[i] = img
         return img
 
     def _scaled(self, i: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Image i resized so its long side is imgsz times a random scale; boxes in its pixels."""
+        """Image i resized so its long side is imgsz times its scale and a random one; boxes in its pixels."""
         img = self._read(i)
         h, w = img.shape[:2]
-        s = self.imgsz / max(h, w)
+        s = self.imgsz * self.scales[i] / max(h, w)
         if rng is not None and self.aug is not None:
             s *= rng.uniform(*self.aug.scale)
         nw, nh = max(1, round(w * s)), max(1, round(h * s))
@@ -299,10 +337,10 @@ class YoloDataset:
     def sample(self, index: int, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One sample: BGR uint8 image [S, S, 3], class ids [n], boxes x1 y1 x2 y2 in its pixels [n, 4].
 
-        Without augmentation S is imgsz (letterboxed); with it S is the crop size."""
+        Without augmentation S is imgsz times the image's scale (letterboxed); with it S is the crop size."""
         s = self.crop
         if self.aug is None:
-            s = self.imgsz
+            s = scaled_size(self.imgsz, self.scales[index])
             img = read_image(self.images[index])
             h, w = img.shape[:2]
             lb, r, (px, py) = letterbox_fixed(img, s)

@@ -36,9 +36,17 @@ def model_from_checkpoint(ckpt: dict) -> torch.nn.Module:
 
 
 def export_onnx(
-    ckpt: dict, out: str | Path, imgsz: int | None = None, opset: int = 17, verify: bool = True
+    ckpt: dict,
+    out: str | Path,
+    imgsz: int | None = None,
+    opset: int = 17,
+    verify: bool = True,
+    dynamic: bool = False,
 ) -> Path:
-    """Write the ONNX file; with `verify`, compare onnxruntime's output with torch's on a random image."""
+    """Write the ONNX file; with `verify`, compare onnxruntime's output with torch's on a random image.
+
+    `dynamic` leaves height and width free (the metadata keeps the trained imgsz as the default), so
+    the detector can run small-fruit frames upsampled; verified then also on a non-square input."""
     import onnx
 
     out = Path(out)
@@ -51,7 +59,6 @@ def export_onnx(
     x = torch.rand(1, 3, s, s, generator=torch.Generator().manual_seed(0))
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # the legacy exporter, chosen on purpose
-        ref = model(x).numpy()
         torch.onnx.export(
             model,
             (x,),
@@ -61,6 +68,9 @@ def export_onnx(
             opset_version=opset,
             dynamo=False,
             do_constant_folding=True,
+            dynamic_axes={"images": {2: "height", 3: "width"}, "output0": {2: "anchors"}}
+            if dynamic
+            else None,
         )
     m = onnx.load(str(out))
     names = {int(k): str(v) for k, v in ckpt["names"].items()}
@@ -84,11 +94,19 @@ def export_onnx(
         import onnxruntime as ort
 
         sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-        got = sess.run(["output0"], {"images": x.numpy()})[0]
-        n = sum((s // st) ** 2 for st in STRIDES)
-        if got.shape != (1, 4 + len(names), n):
-            raise RuntimeError(f"{out}: output shape {got.shape}, expected {(1, 4 + len(names), n)}")
-        err = float(np.abs(got - ref).max())
-        if err > 1e-3 * max(1.0, float(np.abs(ref).max())):
-            raise RuntimeError(f"{out}: onnxruntime differs from torch by {err}")
+        probes = [x]
+        if dynamic:
+            h, w = 32 * (s // 64 + 1), s + 64  # non-square, multiples of the largest stride
+            probes.append(torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(1)))
+        for probe in probes:
+            with torch.no_grad():
+                ref = model(probe).numpy()
+            got = sess.run(["output0"], {"images": probe.numpy()})[0]
+            h, w = probe.shape[2:]
+            n = sum((h // st) * (w // st) for st in STRIDES)
+            if got.shape != (1, 4 + len(names), n):
+                raise RuntimeError(f"{out}: output shape {got.shape}, expected {(1, 4 + len(names), n)}")
+            err = float(np.abs(got - ref).max())
+            if err > 1e-3 * max(1.0, float(np.abs(ref).max())):
+                raise RuntimeError(f"{out}: onnxruntime differs from torch by {err} on a {h}x{w} input")
     return out

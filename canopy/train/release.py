@@ -1,8 +1,9 @@
 """Make the shipped default model from a training run: models/fruit.pt, fruit.onnx, fruit.json.
 
 Copies the run's best checkpoint (half-precision EMA weights, for `--init`), exports it to ONNX in
-the YOLOv8 layout, evaluates the ONNX file on held-out data through the deployed detector path, and
-writes fruit.json with the metrics, the photo split, the learning curve and the data attribution.
+the YOLOv8 layout (height and width dynamic, so small-fruit frames can be run upsampled), evaluates
+the ONNX file on held-out data through the deployed detector path, and writes fruit.json with the
+metrics, the photo split, the learning curve and the data attribution.
 
     python -m canopy.train.release --run /work/runs/fruit --split /work/runs/apple_split/split.json \
         --eval real=/work/runs/apple_split/data.yaml --out models
@@ -31,11 +32,13 @@ def release(run: Path, out: Path, split: dict, evals: dict[str, Path], name: str
     out.mkdir(parents=True, exist_ok=True)
     ckpt = load_checkpoint(run / "best.pt")
     shutil.copy(run / "best.pt", out / f"{name}.pt")
-    onnx_path = export_onnx(ckpt, out / f"{name}.onnx")
+    onnx_path = export_onnx(ckpt, out / f"{name}.onnx", dynamic=True)
     metrics = {}
     for label, data in evals.items():
         spec = load_spec(data)
-        m = evaluate_onnx(onnx_path, spec.images("val"), spec.names, progress=False)
+        m = evaluate_onnx(
+            onnx_path, spec.images("val"), spec.names, progress=False, scales=spec.image_scales("val")
+        )
         metrics[label] = {
             "data": str(data),
             **{

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from actors.detector.yolo import decode as yolo_decode
 from actors.detector.yolo import letterbox as yolo_letterbox
+from actors.detector.yolo import scaled_size
 from canopy.train.data import (
     Augment,
     EpochSampler,
@@ -115,19 +116,27 @@ def predict_torch(
     iou: float = 0.6,
     nc: int = 1,
     progress: bool = False,
+    scales: list[float] | None = None,
 ) -> list[ImageResult]:
-    """Run the torch model as the ONNX file would run: letterbox, export-layout output, yolo decode."""
+    """Run the torch model as the ONNX file would run: letterbox, export-layout output, yolo decode.
+
+    Each image is letterboxed to imgsz times its scale; a batch holds images of one size."""
     was = model.export_mode, model.training
     model.eval()
     model.export_mode = True
+    groups: dict[int, list[Path]] = {}
+    for p, s in zip(images, scales or [1.0] * len(images)):
+        groups.setdefault(scaled_size(imgsz, s), []).append(p)
+    chunks = [
+        (size, ps[i : i + batch]) for size, ps in sorted(groups.items()) for i in range(0, len(ps), batch)
+    ]
     results = []
     try:
-        for i in tqdm(range(0, len(images), batch), desc="val", leave=False, disable=not progress):
-            chunk = images[i : i + batch]
+        for size, chunk in tqdm(chunks, desc="val", leave=False, disable=not progress):
             blobs, geoms, metas = [], [], []
             for p in chunk:
                 rgb = cv2.cvtColor(read_image(p), cv2.COLOR_BGR2RGB)
-                padded, lb = yolo_letterbox(rgb, (imgsz, imgsz))
+                padded, lb = yolo_letterbox(rgb, (size, size))
                 blobs.append(padded.transpose(2, 0, 1))
                 geoms.append(lb)
                 h, w = rgb.shape[:2]
@@ -205,6 +214,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     nc = len(names)
     train_images = spec.images("train")
     val_images = spec.splits.get("val", [])
+    val_scales = spec.scales.get("val", [])
     trained_on = sorted({photo_id(p) for p in train_images})
     aug = Augment(**cfg.augment)
     crop = min(cfg.crop or cfg.imgsz, cfg.imgsz)
@@ -217,6 +227,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         crop=crop,
         cache=cfg.cache,
         no_mosaic_from=cfg.epochs - cfg.close_mosaic,
+        scales=spec.image_scales("train"),
     )
 
     if state is not None:
@@ -316,7 +327,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         bar.close()
         row = {"epoch": epoch + 1, "lr": lr, **{k: v / max(n, 1) for k, v in sums.items()}}
         if val_images:
-            m = evaluate(predict_torch(ema.ema, val_images, cfg.imgsz, nc=nc), names)
+            m = evaluate(predict_torch(ema.ema, val_images, cfg.imgsz, nc=nc, scales=val_scales), names)
             row.update({k: m[k] for k in ("map50", "map50_95", "precision", "recall")})
         else:
             row.update({"map50": 0.0, "map50_95": 0.0, "precision": 0.0, "recall": 0.0})
