@@ -9,7 +9,8 @@ from actors.estimator.features import FrameFeatures
 from actors.estimator.imu_state import FilterState
 from actors.estimator.msckf import Observation, StereoRig, _views, feature_jacobian, triangulate
 from actors.estimator.so3 import exp_so3, matrix_to_quat
-from actors.estimator.vio import Vio
+from actors.estimator.vio import Vio, VioConfig
+from actors.estimator.zupt import ZuptConfig
 from actors.frames import quat_to_matrix
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
@@ -27,7 +28,8 @@ def imu_stream(motion, duration_s, noise=False, rate_hz=400.0):
 
 def test_imu_propagation_follows_the_true_motion():
     motion = Motion(start=np.array([0.0, 0.0, 2.0]))
-    vio = Vio(initial_position_m=motion.start)
+    # propagation alone: no zero-velocity updates (the ideal IMU's slow start of motion looks like rest)
+    vio = Vio(VioConfig(zupt=ZuptConfig(enabled=False)), initial_position_m=motion.start)
     for s in imu_stream(motion, 6.0):
         vio.add_imu(s.stamp_ns, s.accel_mps2, s.gyro_rps)
     truth = motion.state(vio.state.stamp_ns * 1e-9)

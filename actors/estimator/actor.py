@@ -16,6 +16,7 @@ import numpy as np
 from actors.estimator.features import TrackerConfig
 from actors.estimator.imu_state import ImuNoiseModel
 from actors.estimator.vio import Vio, VioConfig
+from actors.estimator.zupt import ZuptConfig
 from actors.messages import ImuSample, Odometry, StereoFrame
 from runtime import Actor, Input, Output, s_to_ns
 
@@ -23,8 +24,8 @@ MODES = ("vio", "external", "truth")
 
 
 def vio_config_from_dict(data: dict[str, Any], where: str) -> VioConfig:
-    """A VioConfig from a plain table, with nested `noise` and `tracker` tables."""
-    nested = {"noise": ImuNoiseModel, "tracker": TrackerConfig}
+    """A VioConfig from a plain table, with nested `noise`, `tracker` and `zupt` tables."""
+    nested = {"noise": ImuNoiseModel, "tracker": TrackerConfig, "zupt": ZuptConfig}
     known = {f.name for f in fields(VioConfig)}
     kwargs = {}
     for key, value in data.items():

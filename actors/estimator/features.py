@@ -23,6 +23,11 @@ class TrackerConfig:
     ransac_px: float = 1.5
     stereo_row_px: float = 1.5  # rectified: a right match must sit on the left point's row
     min_disparity_px: float = 0.25
+    # Shi-Tomasi score (cv2.cornerMinEigenVal, 5 px block, 8-bit image) a new corner must reach. `quality`
+    # is relative to the frame's best corner, so a textureless view (bare ground, sky) would still yield
+    # `max_features` corners of sensor noise, which KLT "tracks" to random places; noise scores below
+    # about 3e-4 here, real corners above 5e-3.
+    min_eigenvalue: float = 1e-3
 
 
 @dataclass
@@ -69,11 +74,15 @@ class StereoTracker:
         need = self.config.max_features - len(self._pts)
         if need <= 0:
             return
+        best = float(cv2.cornerMinEigenVal(cur, 5).max())
+        if best < self.config.min_eigenvalue:
+            return  # nothing but noise to track
+        quality = max(self.config.quality, self.config.min_eigenvalue / best)
         mask = np.full(cur.shape, 255, np.uint8)
         for x, y in self._pts:
             cv2.circle(mask, (int(x), int(y)), self.config.min_distance_px, 0, -1)
         corners = cv2.goodFeaturesToTrack(
-            cur, need, self.config.quality, self.config.min_distance_px, mask=mask, blockSize=5
+            cur, need, quality, self.config.min_distance_px, mask=mask, blockSize=5
         )
         if corners is None:
             return

@@ -127,13 +127,15 @@ class FilterState:
             c.rotation = orthonormalize(c.rotation @ exp_so3(dx[i : i + 3]))
             c.position = c.position + dx[i + 3 : i + 6]
 
-    def ekf_update(self, h: np.ndarray, r: np.ndarray, sigma: float) -> None:
-        """A linear update with isotropic measurement noise; Joseph form keeps P symmetric and positive."""
+    def ekf_update(self, h: np.ndarray, r: np.ndarray, sigma) -> None:
+        """A linear update with independent measurement noise (one sigma, or one per row); Joseph form
+        keeps P symmetric and positive."""
         self.flush()
         p = self.cov
-        s = h @ p @ h.T + (sigma * sigma) * np.eye(len(r))
+        var = np.broadcast_to(np.square(np.asarray(sigma, float)), (len(r),))
+        s = h @ p @ h.T + np.diag(var)
         k = np.linalg.solve(s, h @ p).T
         self.correct(k @ r)
         ikh = np.eye(p.shape[0]) - k @ h
-        p = ikh @ p @ ikh.T + (sigma * sigma) * (k @ k.T)
+        p = ikh @ p @ ikh.T + (k * var) @ k.T
         self.cov = 0.5 * (p + p.T)

@@ -1,7 +1,9 @@
-"""Stereo-inertial odometry: IMU propagation at its own rate, an MSCKF update per stereo frame.
+"""Stereo-inertial odometry: IMU propagation at its own rate, an MSCKF update per stereo frame, and
+zero-velocity updates while the IMU says the vehicle is at rest.
 
 Starts at rest: roll, pitch and the gyro bias come from the first `init_s` of IMU samples; position
-and yaw from the takeoff pose the mission gives (a real flight knows where it took off).
+and yaw from the takeoff pose the mission gives (a real flight knows where it took off). At rest no
+frame is cloned (as OpenVINS does): identical poses add nothing but parallax-free tracks.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from actors.estimator.features import FrameFeatures, StereoTracker, TrackerConfi
 from actors.estimator.imu_state import GRAVITY, IMU_DIM, FilterState, ImuNoiseModel
 from actors.estimator.msckf import Observation, StereoRig, UpdateStats, msckf_update
 from actors.estimator.so3 import matrix_to_quat
+from actors.estimator.zupt import RestDetector, ZuptConfig, zupt_update
 from actors.messages import CameraIntrinsics
 
 
@@ -31,6 +34,7 @@ class VioConfig:
     initial_accel_bias_sigma_mps2: float = 0.05
     noise: ImuNoiseModel = field(default_factory=ImuNoiseModel)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    zupt: ZuptConfig = field(default_factory=ZuptConfig)
 
 
 @dataclass
@@ -40,6 +44,8 @@ class VioStats:
     features_used: int = 0
     features_rejected: int = 0
     update_rows: int = 0
+    zupt_updates: int = 0
+    frames_at_rest: int = 0
 
 
 def _level(mean_accel: np.ndarray, yaw: float) -> np.ndarray:
@@ -72,6 +78,8 @@ class Vio:
         self._init_samples: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._last_imu: tuple[np.ndarray, np.ndarray] | None = None
         self._tracks: dict[int, list[Observation]] = {}
+        self._rest = RestDetector(self.config.zupt)
+        self.at_rest = False  # the last finished IMU window passed the rest test
 
     @property
     def initialized(self) -> bool:
@@ -112,6 +120,14 @@ class Vio:
             self.state.stamp_ns = stamp_ns
             self.stats.imu_steps += 1
         self._last_imu = (accel, gyro)
+        if self.config.zupt.enabled:
+            window = self._rest.add(stamp_ns, accel, gyro)
+            if window is not None:
+                noise = self.config.noise
+                self.at_rest = self._rest.at_rest(window, self.state, noise) and zupt_update(
+                    self.state, window, noise, self.config.zupt
+                )
+                self.stats.zupt_updates += self.at_rest
 
     # -- stereo -------------------------------------------------------------------------------
     def add_stereo(
@@ -145,6 +161,10 @@ class Vio:
         if dt > 0 and self._last_imu is not None:  # hold the last reading up to the frame's stamp
             st.propagate(self._last_imu[0], self._last_imu[1], dt, self.config.noise)
             st.stamp_ns = stamp_ns
+        if self.at_rest:
+            self.stats.frames += 1
+            self.stats.frames_at_rest += 1
+            return UpdateStats()
         st.augment()
         clone_stamp = st.clones[-1].stamp_ns
         k_inv = np.linalg.inv(intrinsics.matrix())
