@@ -8,7 +8,8 @@ import time
 import cv2
 import numpy as np
 
-from actors.estimator.vio import Vio
+from actors.estimator.vio import Vio, VioConfig
+from actors.estimator.zupt import ZuptConfig
 from actors.messages import CameraIntrinsics
 from canopy.bench import BenchResult
 from sim.orchard_gen import build_orchard
@@ -33,7 +34,9 @@ def _frames(n: int, intr: CameraIntrinsics):
 def run(quick: bool = False) -> BenchResult:
     n_imu = 2000 if quick else 8000
     n_frames = 8 if quick else 30
-    vio = Vio(initial_position_m=(0.0, 3.0, 2.0))
+    # The synthetic IMU below is at rest while the frames move: no zero-velocity updates, or every frame
+    # would be skipped as taken at rest and the update figure would measure nothing.
+    vio = Vio(VioConfig(zupt=ZuptConfig(enabled=False)), initial_position_m=(0.0, 3.0, 2.0))
     g = np.array([0.0, 0.0, 9.81])
     for k in range(200):  # level at rest
         vio.add_imu(k * 2_500_000, g, np.zeros(3))
