@@ -63,7 +63,7 @@ class DemoConfig:
     estimator: str = "vio"  # "truth" only when asked for explicitly
     detector: str = "model"  # "model" (models/fruit.onnx or `model`) or "ideal" (the renderer's boxes)
     model: str | None = None
-    conf_threshold: float = 0.25
+    conf_threshold: float = 0.1  # ByteTrack's low threshold: weak boxes keep tracks alive
     detector_upscale: float = 2.0  # frames are detected at twice their size: fruit are 5-15 px
     mqtt: str | None = None  # HOST[:PORT]
     vehicle_id: str = "demo"

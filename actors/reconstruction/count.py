@@ -41,8 +41,12 @@ class CountConfig:
     fruit_radius_m: float = 0.04  # typical fruit radius: sets the DBSCAN neighbourhood and the scoring gate
     eps_radii: float = 1.2
     class_ids: tuple[int, ...] | None = None  # detector classes that are fruit (None: all)
-    # buffered IoU: fruit boxes are a few pixels and move about their size per frame
-    tracker: ByteTrackConfig = field(default_factory=lambda: ByteTrackConfig(match_buffer=0.3))
+    # Buffered IoU: fruit boxes are a few pixels and move about their size per frame. The high/low split
+    # sits lower than ByteTrack's 0.5 (tuned for pedestrians): our detector scores correct boxes on
+    # 10-30 px rendered fruit at 0.2-0.6, so 0.5 would start almost no track.
+    tracker: ByteTrackConfig = field(
+        default_factory=lambda: ByteTrackConfig(match_buffer=0.3, track_thresh=0.3, new_track_margin=0.05)
+    )
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
     pose_slack_ns: int = 50_000_000  # frames this far outside the odometry's span still get a pose

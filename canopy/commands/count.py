@@ -29,7 +29,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mission", type=Path, help="mission file (canopy.mission/1) for the tree positions")
     p.add_argument("--truth", type=Path, help="simulation truth (truth.json) to score against")
     p.add_argument("--fruit-radius-m", type=float, default=0.04, help="typical fruit radius (default 0.04 m)")
-    p.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold")
+    p.add_argument(
+        "--conf",
+        type=float,
+        default=0.1,
+        help="detector confidence threshold (default 0.1: ByteTrack keeps tracks alive with weak boxes)",
+    )
     p.add_argument(
         "--upscale",
         type=float,

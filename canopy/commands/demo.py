@@ -34,7 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="model: the ONNX detector (default models/fruit.onnx); ideal: the renderer's fruit boxes",
     )
     p.add_argument("--model", type=Path, help="detector ONNX model (default models/fruit.onnx)")
-    p.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (default 0.25)")
+    p.add_argument(
+        "--conf",
+        type=float,
+        default=0.1,
+        help="detector confidence threshold (default 0.1, ByteTrack's low one)",
+    )
     p.add_argument(
         "--truth-estimator",
         action="store_true",
