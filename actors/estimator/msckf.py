@@ -116,7 +116,7 @@ def feature_jacobian(state: FilterState, rows, point: np.ndarray, rig: StereoRig
 
 
 @lru_cache(maxsize=512)
-def _chi2_threshold(prob: float, dof: int) -> float:
+def chi2_threshold(prob: float, dof: int) -> float:
     return float(chi2.ppf(prob, dof))
 
 
@@ -157,7 +157,7 @@ def msckf_update(
         r_o, h_o = nullspace_project(r, hx, hf)
         s = h_o @ state.cov @ h_o.T + sigma * sigma * np.eye(len(r_o))
         gamma = float(r_o @ np.linalg.solve(s, r_o))
-        if gamma > _chi2_threshold(chi2_prob, len(r_o)):
+        if gamma > chi2_threshold(chi2_prob, len(r_o)):
             stats.features_rejected += 1
             continue
         blocks_r.append(r_o)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from actors.estimator.imu_state import GRAVITY, FilterState, ImuNoiseModel
-from actors.estimator.msckf import _chi2_threshold
+from actors.estimator.msckf import chi2_threshold
 from actors.estimator.so3 import skew
 
 
@@ -110,7 +110,7 @@ def zupt_update(state: FilterState, w: Window, noise: ImuNoiseModel, config: Zup
     sigma = np.r_[np.full(3, config.velocity_sigma_mps), np.full(3, sg), np.full(3, sa)]
     state.flush()
     s = h @ state.cov @ h.T + np.diag(sigma**2)
-    if float(r @ np.linalg.solve(s, r)) > _chi2_threshold(config.chi2_prob, len(r)):
+    if float(r @ np.linalg.solve(s, r)) > chi2_threshold(config.chi2_prob, len(r)):
         return False
     state.ekf_update(h, r, sigma)
     return True
