@@ -19,6 +19,7 @@ from canopy.train.data import APPLE_DATA
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "fruit.onnx"
+RENDERED_RECALL, RENDERED_PRECISION = 0.6, 0.65  # measured 0.75 and 0.82 on 60 boxes
 
 
 def _meta() -> dict:
@@ -49,9 +50,12 @@ def test_layout_and_metadata():
     (inp,), (out,) = sess.get_inputs(), sess.get_outputs()
     meta = _meta()
     s = ast.literal_eval(meta["imgsz"])[0]
-    assert inp.name == "images" and inp.shape == [1, 3, s, s] and inp.type == "tensor(float)"
-    assert out.name == "output0"
-    assert out.shape == [1, 5, (s // 8) ** 2 + (s // 16) ** 2 + (s // 32) ** 2]
+    # height and width are free (flight frames run upsampled); the trained size is the default
+    assert inp.name == "images" and inp.shape[:2] == [1, 3] and inp.type == "tensor(float)"
+    assert all(isinstance(d, str) for d in inp.shape[2:]) and s % 32 == 0
+    assert out.name == "output0" and out.shape[:2] == [1, 5]
+    y = sess.run(None, {"images": np.zeros((1, 3, s, s + 64), np.float32)})[0]
+    assert y.shape == (1, 5, sum((s // st) * ((s + 64) // st) for st in (8, 16, 32)))
     assert ast.literal_eval(meta["names"]) == {0: "fruit"}
     assert meta["stride"] == "32" and meta["task"] == "detect"
     assert MODEL.stat().st_size + (REPO / "models" / "fruit.pt").stat().st_size < 12e6
@@ -68,6 +72,24 @@ def test_held_out_photos_are_not_in_training():
     assert "CC BY 4.0" in info["attribution"] and "AppleBBCH81" in info["attribution"]
 
 
+def _greedy_matches(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray) -> int:
+    """Ground-truth boxes found at IoU >= 0.5, best score first, each matched once."""
+    if not len(boxes) or not len(gt):
+        return 0
+    iou = _iou(boxes.astype(np.float64), gt)
+    used: set[int] = set()
+    for i in np.argsort(-scores):
+        j = next((j for j in np.argsort(-iou[i]) if iou[i, j] >= 0.5 and j not in used), None)
+        if j is not None:
+            used.add(j)
+    return len(used)
+
+
+def _xyxy(rows: np.ndarray, w: int, h: int) -> np.ndarray:
+    cx, cy, bw, bh = rows[:, 1] * w, rows[:, 2] * h, rows[:, 3] * w, rows[:, 4] * h
+    return np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], 1)
+
+
 def test_finds_real_apples_on_held_out_photos():
     det = YoloDetector(DetectorConfig(MODEL, conf_threshold=0.25))
     found = total = n_pred = 0
@@ -75,33 +97,41 @@ def test_finds_real_apples_on_held_out_photos():
         for img_path in sorted((APPLE_DATA / "images").glob(f"{photo}_*.jpg"))[::4]:
             rows = np.loadtxt(APPLE_DATA / "labels" / f"{img_path.stem}.txt", ndmin=2)
             rgb = cv2.cvtColor(cv2.imread(str(img_path)), cv2.COLOR_BGR2RGB)
-            h, w = rgb.shape[:2]
-            gt = np.stack(
-                [
-                    (rows[:, 1] - rows[:, 3] / 2) * w,
-                    (rows[:, 2] - rows[:, 4] / 2) * h,
-                    (rows[:, 1] + rows[:, 3] / 2) * w,
-                    (rows[:, 2] + rows[:, 4] / 2) * h,
-                ],
-                1,
-            )
+            gt = _xyxy(rows, rgb.shape[1], rgb.shape[0])
             boxes, scores, _ = det.detect(rgb)
             n_pred += len(boxes)
             total += len(gt)
-            if not len(boxes) or not len(gt):
-                continue
-            iou = _iou(boxes.astype(np.float64), gt)
-            used = set()
-            for i in np.argsort(-scores):  # greedy, best score first, each fruit matched once
-                j = next((j for j in np.argsort(-iou[i]) if iou[i, j] >= 0.5 and j not in used), None)
-                if j is not None:
-                    used.add(j)
-            found += len(used)
+            found += _greedy_matches(boxes, scores, gt)
     assert total > 100
     recall = found / total
     precision = found / max(n_pred, 1)
     assert recall >= 0.7, f"recall {recall:.3f} on {total} held-out apples"
     assert precision >= 0.6, f"precision {precision:.3f}"
+
+
+def test_finds_rendered_fruit_in_an_orchard_it_never_saw(tmp_path):
+    """Flight-sized frames (640 x 480) of a new orchard (dataset seed 5; training used seeds 0 and 1),
+    seen at 2x as `canopy count` runs them."""
+    from canopy.commands.detect import flight_detector
+    from sim.dataset import DatasetConfig, build_dataset
+
+    cfg = DatasetConfig(images=8, seed=5, images_per_orchard=8, species=("apple",))
+    build_dataset(tmp_path, cfg)
+    det = flight_detector(MODEL, 0.25, 640, 2.0)
+    found = total = n_pred = 0
+    for img_path in sorted((tmp_path / "images" / "train").glob("*.jpg")):
+        rows = np.loadtxt(tmp_path / "labels" / "train" / f"{img_path.stem}.txt", ndmin=2)
+        rgb = cv2.cvtColor(cv2.imread(str(img_path)), cv2.COLOR_BGR2RGB)
+        gt = _xyxy(rows, rgb.shape[1], rgb.shape[0]) if rows.size else np.zeros((0, 4))
+        boxes, scores, _ = det.detect(rgb)
+        n_pred += len(boxes)
+        total += len(gt)
+        found += _greedy_matches(boxes, scores, gt)
+    assert total > 50
+    recall, precision = found / total, found / max(n_pred, 1)
+    print(f"rendered: recall {recall:.3f} precision {precision:.3f} on {total} boxes")
+    assert recall >= RENDERED_RECALL, f"recall {recall:.3f} on {total} rendered fruit"
+    assert precision >= RENDERED_PRECISION, f"precision {precision:.3f}"
 
 
 def test_checkpoint_matches_the_onnx_export():

@@ -74,6 +74,9 @@ def export_onnx(
         )
     m = onnx.load(str(out))
     names = {int(k): str(v) for k, v in ckpt["names"].items()}
+    if dynamic:  # the exporter leaves batch and channel symbolic too; they are fixed by the layout
+        dims = m.graph.output[0].type.tensor_type.shape.dim
+        dims[0].dim_value, dims[1].dim_value = 1, 4 + len(names)
     meta = {
         "description": "canopy fruit detector (YOLOv8 output layout)",
         "author": "canopy",
