@@ -42,10 +42,14 @@ class CountConfig:
     eps_radii: float = 1.2
     class_ids: tuple[int, ...] | None = None  # detector classes that are fruit (None: all)
     # Buffered IoU: fruit boxes are a few pixels and move about their size per frame. The high/low split
-    # sits lower than ByteTrack's 0.5 (tuned for pedestrians): our detector scores correct boxes on
-    # 10-30 px rendered fruit at 0.2-0.6, so 0.5 would start almost no track.
+    # sits lower than ByteTrack's 0.5 (tuned for pedestrians), and IoU is not weighted by the score:
+    # the detector scores correct boxes on 5-15 px rendered fruit at 0.2-0.5 (median 0.33), so 0.5 would
+    # start almost no track and a fused cost would match almost none (demo flight: 190 vs 250 counted
+    # of 264 with fusion on and off).
     tracker: ByteTrackConfig = field(
-        default_factory=lambda: ByteTrackConfig(match_buffer=0.3, track_thresh=0.3, new_track_margin=0.05)
+        default_factory=lambda: ByteTrackConfig(
+            match_buffer=0.3, track_thresh=0.3, new_track_margin=0.05, fuse_score=False
+        )
     )
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
