@@ -274,10 +274,17 @@ def triangulate_known_poses(
     def angle(xyz: np.ndarray, obs: list[tuple[int, int]]) -> float:
         return _tri_angle_deg(np.array([rec.image(i).projection_center() for i, _ in obs]), xyz)
 
+    def solve_strong(obs: list[tuple[int, int]], min_try: int):
+        """RANSAC triangulation (tried on `min_try` or more observations) and whether it stands on its
+        own: enough inliers whose rays meet at a wide enough angle."""
+        got = solve(obs) if len(obs) >= min_try else None
+        return got, got is not None and len(got[1]) >= cfg.min_observations and angle(*got) >= strong_deg
+
     def solve_any(obs: list[tuple[int, int]]):
-        """RANSAC triangulation; where the rays meet at a small angle, the prior-weighted solve."""
-        got = solve(obs) if len(obs) >= 2 else None
-        if got is not None and len(got[1]) >= cfg.min_observations and angle(*got) >= strong_deg:
+        """(xyz, obs, used the prior): RANSAC triangulation; where the rays meet at a small angle, the
+        prior-weighted solve."""
+        got, strong = solve_strong(obs, 2)
+        if strong:
             return got[0], got[1], False
         if not cfg.depth_prior:
             return None
@@ -292,8 +299,8 @@ def triangulate_known_poses(
         if len(obs) < min_obs:
             continue
         tried += 1
-        got = solve(obs) if len(obs) >= cfg.min_observations else None
-        if got is not None and len(got[1]) >= cfg.min_observations and angle(*got) >= strong_deg:
+        got, strong = solve_strong(obs, cfg.min_observations)
+        if strong:
             cands.append({"keys": [key], "xyz": got[0], "obs": got[1], "prior": False})
         elif cfg.depth_prior:
             weak.append((key, obs, None if got is None else got[0]))
@@ -307,14 +314,8 @@ def triangulate_known_poses(
                 reach = 3.0 * prior.sigma_log * prior.mean_depth(xyz, obs)
                 cands.append({"keys": [key], "xyz": xyz, "obs": obs, "prior": True, "reach": reach})
 
-    def solve_merge(obs):
-        got = solve_any(obs)
-        if got is not None:
-            solve_merge.prior = got[2]
-        return None if got is None else got[:2]
-
     merges = (
-        _merge_fragments(cands, solve_merge, fits, cfg.merge_search_m, lambda: solve_merge.prior, prior.reach)
+        _merge_fragments(cands, solve_any, fits, cfg.merge_search_m, prior.reach)
         if cfg.merge_fragments
         else 0
     )
@@ -355,10 +356,10 @@ def triangulate_known_poses(
     return lm
 
 
-def _merge_fragments(
-    cands: list[dict], solve, fits, search_m: float, was_prior=lambda: False, reach=lambda c: 0.0
-) -> int:
+def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lambda c: 0.0) -> int:
     """Join landmarks that are one fruit (a track broken by an id switch or an occlusion).
+
+    `solve(obs)` gives (xyz, inlier obs, whether the depth prior placed it) or None.
 
     Two candidates nearer than `search_m` (or the reach of a depth-prior candidate, which is uncertain
     along its rays) are joined, nearest pairs first, when they share no frame
@@ -388,11 +389,11 @@ def _merge_fragments(
             got = solve(union)
             if got is None or len(got[1]) < len(union) or not fits(got[0], union):
                 continue
-            best = (i, j, got, was_prior())
+            best = (i, j, got)
             break
         if best is None:
             return joins
-        i, j, (x, obs), used_prior = best
+        i, j, (x, obs, used_prior) = best
         cands[i] = {"keys": cands[i]["keys"] + cands[j]["keys"], "xyz": x, "obs": obs, "prior": used_prior}
         if used_prior:
             cands[i]["reach"] = max(reach(a), reach(b))
