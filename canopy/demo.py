@@ -330,6 +330,8 @@ def detection_quality(detections: dict, frame_truth: list, iou_min: float = 0.5)
     """Per-frame boxes against the renderer's fruit boxes, one to one at IoU >= `iou_min`."""
     from scipy.optimize import linear_sum_assignment
 
+    from actors.tracker.bytetrack import iou_matrix
+
     tp = n_det = n_truth = 0
     for ft in frame_truth:
         t = np.asarray(ft.boxes_xyxy, np.float64).reshape(-1, 4)
@@ -338,10 +340,7 @@ def detection_quality(detections: dict, frame_truth: list, iou_min: float = 0.5)
         n_det, n_truth = n_det + len(b), n_truth + len(t)
         if not len(b) or not len(t):
             continue
-        lo, hi = np.maximum(b[:, None, :2], t[None, :, :2]), np.minimum(b[:, None, 2:], t[None, :, 2:])
-        inter = np.prod(np.clip(hi - lo, 0, None), axis=2)
-        area = lambda x: np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=1)  # noqa: E731
-        iou = inter / np.maximum(area(b)[:, None] + area(t)[None, :] - inter, 1e-9)
+        iou = iou_matrix(b, t)
         r, c = linear_sum_assignment(-iou)
         tp += int((iou[r, c] >= iou_min).sum())
     frames = max(len(frame_truth), 1)
