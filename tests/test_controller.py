@@ -14,19 +14,11 @@ from actors.controller.geometric import (
     quat_to_matrix,
     reference_from_trajectory,
 )
+from actors.estimator.so3 import matrix_to_quat
 from actors.messages import Trajectory
 from actors.planner.primitives import min_jerk
 
 G = 9.81
-
-
-def _quat_from_matrix(R):
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
 
 
 def test_hover_gives_weight_and_zero_rates():
@@ -55,7 +47,7 @@ def test_flatness_thrust_and_rates_along_a_trajectory():
         ref = ref_at(t)
         f = law.desired_thrust_vector(ref, ref.position_m, ref.velocity_mps)
         Rd = law.desired_attitude(f, 0.3)
-        thrust, rates = law.compute(ref, ref.position_m, ref.velocity_mps, _quat_from_matrix(Rd))
+        thrust, rates = law.compute(ref, ref.position_m, ref.velocity_mps, matrix_to_quat(Rd))
         acc = ref.acceleration_mps2 + [0, 0, G]
         assert abs(thrust - cfg.mass_kg * np.linalg.norm(acc)) < 1e-6
 
@@ -86,7 +78,7 @@ def _simulate(traj: Trajectory, p0, v0, yaw0, seconds, cfg=None, rate_tau_s=0.03
         t_ns = int(round(i * dt * 1e9))
         if i % ctrl_every == 0:
             ref = reference_from_trajectory(traj, t_ns)
-            thrust, cmd = law.compute(ref, p, v, _quat_from_matrix(R))
+            thrust, cmd = law.compute(ref, p, v, matrix_to_quat(R))
             errors.append(np.linalg.norm(ref.position_m - p))
         w += (cmd - w) * dt / rate_tau_s
         acc = R[:, 2] * thrust / cfg.mass_kg - [0, 0, G]
@@ -134,5 +126,5 @@ def test_quaternion_matrix_round_trip():
         q /= np.linalg.norm(q)
         R = quat_to_matrix(q)
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
-        q2 = _quat_from_matrix(R)
+        q2 = matrix_to_quat(R)
         assert abs(abs(q @ q2) - 1) < 1e-9

@@ -14,21 +14,13 @@ import pytest
 
 from actors.controller.actor import ControllerActor
 from actors.controller.geometric import ControllerConfig, quat_to_matrix
+from actors.estimator.so3 import matrix_to_quat
 from actors.messages import DepthFrame, Odometry, RateThrustSetpoint
 from actors.planner.actor import PlannerActor
 from canopy.bench.planner import body_from_camera, default_intrinsics, orchard_scene
 from runtime import Actor, Graph, Input, Output, Policy, SimClock
 
 G = 9.81
-
-
-def _quat(R):
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
 
 
 class Vehicle(Actor):
@@ -67,7 +59,9 @@ class Vehicle(Actor):
             now = self.clock.now_ns()
             self.trail.append(self.p.copy())
             await self.odom.send(
-                Odometry(now, self.p.copy(), _quat(self.R), self.v.copy(), self.w.copy(), None, "truth")
+                Odometry(
+                    now, self.p.copy(), matrix_to_quat(self.R), self.v.copy(), self.w.copy(), None, "truth"
+                )
             )
 
 
@@ -81,7 +75,7 @@ class DepthCamera(Actor):
 
     async def tick(self):
         wfb = np.eye(4)
-        wfb[:3, :3] = quat_to_matrix(_quat(self.vehicle.R))
+        wfb[:3, :3] = quat_to_matrix(matrix_to_quat(self.vehicle.R))
         wfb[:3, 3] = self.vehicle.p
         d = self.scene.render(wfb @ self.bfc, self.k)
         await self.depth.send(DepthFrame(self.clock.now_ns(), d, self.k, self.bfc))
