@@ -122,16 +122,17 @@ class FlightManager:
     # -- what to fly ------------------------------------------------------------------------------
     def takeoff_trajectory(self, position_m: np.ndarray, stamp_ns: int) -> Trajectory:
         self.origin = np.asarray(position_m, float).copy()
-        top = self.origin + [0.0, 0.0, self.takeoff_height_m - self.origin[2]]
-        self.breadcrumbs = [self.origin.copy(), top]
+        self.breadcrumbs = [self.origin.copy(), self._above(self.origin)]
         return self.climb_trajectory(self.origin, stamp_ns)
+
+    def _above(self, position_m: np.ndarray) -> np.ndarray:
+        return position_m + [0.0, 0.0, self.takeoff_height_m - position_m[2]]
 
     def climb_trajectory(self, position_m: np.ndarray, stamp_ns: int) -> Trajectory:
         """From here straight up (or down) to the mission height."""
         here = np.asarray(position_m, float)
-        top = here + [0.0, 0.0, self.takeoff_height_m - here[2]]
         speed = self.config.takeoff_speed_mps
-        return rest_to_rest(np.array([here, top]), speed, stamp_ns, self.yaw_rad, "takeoff")
+        return rest_to_rest(np.array([here, self._above(here)]), speed, stamp_ns, self.yaw_rad, "takeoff")
 
     def remember(self, position_m: np.ndarray) -> None:
         if self.phase in ("mission", "paused") and (
