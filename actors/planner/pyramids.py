@@ -238,12 +238,8 @@ class PyramidSet:
         if self._near_tree is None:
             from scipy.spatial import cKDTree
 
-            k = self.k
-            v, u = np.mgrid[0 : k.height, 0 : k.width]
             d = self.depth
-            keep = (d > 0) & (d <= self.near_depth_m + self.radius_m + 0.2)
-            z = d[keep]
-            pts = np.stack([(u[keep] - k.cx) / k.fx * z, (v[keep] - k.cy) / k.fy * z, z], axis=1)
+            pts = _backproject(d, self.k, (d > 0) & (d <= self.near_depth_m + self.radius_m + 0.2))
             if self.remembered is not None and len(self.remembered):
                 pts = np.vstack([pts, self.remembered])
             self._near_tree = cKDTree(pts) if len(pts) else None
@@ -367,12 +363,17 @@ class PyramidSet:
         return ~failed
 
 
+def _backproject(depth_m: np.ndarray, k: CameraIntrinsics, keep: np.ndarray) -> np.ndarray:
+    """The pixels where `keep` holds, in row-major order, as camera-frame points (N, 3)."""
+    v, u = np.nonzero(keep)
+    z = depth_m[v, u]
+    return np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], axis=1)
+
+
 def surface_points(depth_m: np.ndarray, k: CameraIntrinsics, max_depth_m: float, voxel_m: float = 0.05):
     """Valid pixels no deeper than `max_depth_m`, back-projected (camera frame), one per voxel: (N, 3)."""
     d = np.asarray(depth_m, float)
-    v, u = np.nonzero((d > 0) & np.isfinite(d) & (d <= max_depth_m))
-    z = d[v, u]
-    pts = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], axis=1)
+    pts = _backproject(d, k, (d > 0) & np.isfinite(d) & (d <= max_depth_m))
     if len(pts):
         _, first = np.unique(np.floor(pts / voxel_m).astype(np.int64), axis=0, return_index=True)
         pts = pts[np.sort(first)]
