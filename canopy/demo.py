@@ -63,7 +63,7 @@ class DemoConfig:
     estimator: str = "vio"  # "truth" only when asked for explicitly
     detector: str = "model"  # "model" (models/fruit.onnx or `model`) or "ideal" (the renderer's boxes)
     model: str | None = None
-    conf_threshold: float = 0.1  # ByteTrack's low threshold: weak boxes keep tracks alive
+    conf_threshold: float | None = None  # None: ByteTrack's low threshold (weak boxes keep tracks alive)
     detector_upscale: float = 2.0  # frames are detected at twice their size: fruit are 5-15 px
     mqtt: str | None = None  # HOST[:PORT]
     vehicle_id: str = "demo"
@@ -398,7 +398,9 @@ def count(
             model, cfg.conf_threshold, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale
         )
         flight.detections = run_detector(flight, yolo.detect, progress)
-        detector.update(model=str(model), conf_threshold=cfg.conf_threshold, input_hw=list(yolo.input_hw))
+        detector.update(
+            model=str(model), conf_threshold=yolo.config.conf_threshold, input_hw=list(yolo.input_hw)
+        )
     detect_s = time.perf_counter() - t1
     detector.update(detection_quality(flight.detections, frame_truth))
 

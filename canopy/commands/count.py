@@ -32,8 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--conf",
         type=float,
-        default=0.1,
-        help="detector confidence threshold (default 0.1: ByteTrack keeps tracks alive with weak boxes)",
+        help="detector confidence threshold (default: ByteTrack's low threshold, 0.1; weak boxes keep "
+        "tracks alive)",
     )
     p.add_argument(
         "--upscale",

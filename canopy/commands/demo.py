@@ -37,8 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--conf",
         type=float,
-        default=0.1,
-        help="detector confidence threshold (default 0.1, ByteTrack's low one)",
+        help="detector confidence threshold (default: ByteTrack's low threshold, 0.1)",
     )
     p.add_argument(
         "--truth-estimator",
@@ -54,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
 
     if args.species not in SPECIES:
         raise UsageError(f"--species {args.species!r}: expected one of {', '.join(SPECIES)}")
-    if not 0.0 <= args.conf <= 1.0:
+    if args.conf is not None and not 0.0 <= args.conf <= 1.0:
         raise UsageError(f"--conf must be in [0, 1], got {args.conf}")
     if args.model is not None and not args.model.is_file():
         raise UsageError(f"--model {args.model} does not exist")

@@ -21,11 +21,15 @@ def default_model() -> Path:
     return DEFAULT_MODEL
 
 
-def flight_detector(model: Path | None, conf: float, frame_px: int, upscale: float):
+def flight_detector(model: Path | None, conf: float | None, frame_px: int, upscale: float):
     """The detector for a flight's frames (long side `frame_px`), each seen at `upscale` times its size:
-    fruit at alley range are 5-15 px in a 640 x 480 frame; the default model learnt rendered frames at 2x."""
+    fruit at alley range are 5-15 px in a 640 x 480 frame; the default model learnt rendered frames at 2x.
+    `conf` None: the counting tracker's low threshold (weaker boxes would be ignored by it anyway)."""
     from actors.detector.yolo import DetectorConfig, ModelError, YoloDetector, scaled_size
+    from actors.reconstruction.count import CountConfig
 
+    if conf is None:
+        conf = CountConfig().tracker.low_thresh
     if not 0.25 <= upscale <= 4:
         raise UsageError(f"--upscale {upscale}: expected a factor in [0.25, 4]")
     try:
