@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from canopy.commands.detect import FLIGHT_UPSCALE
+
 RGB_HFOV_DEG = 90.0  # the D455 colour camera the simulated flight renders
 
 
@@ -64,7 +66,7 @@ class DemoConfig:
     detector: str = "model"  # "model" (models/fruit.onnx or `model`) or "ideal" (the renderer's boxes)
     model: str | None = None
     conf_threshold: float | None = None  # None: ByteTrack's low threshold (weak boxes keep tracks alive)
-    detector_upscale: float = 2.0  # frames are detected at twice their size: fruit are 5-15 px
+    detector_upscale: float = FLIGHT_UPSCALE  # frames are detected at twice their size: fruit are 5-15 px
     mqtt: str | None = None  # HOST[:PORT]
     vehicle_id: str = "demo"
     quick: bool = False

@@ -12,6 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
+from canopy.commands.detect import FLIGHT_UPSCALE
 from canopy.errors import JobFailed, UsageError
 
 
@@ -38,8 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--upscale",
         type=float,
-        default=2.0,
-        help="the detector sees each frame at this multiple of its size (default 2: small fruit)",
+        default=FLIGHT_UPSCALE,
+        help=f"the detector sees each frame at this multiple of its size (default {FLIGHT_UPSCALE:g}: "
+        "small fruit)",
     )
     p.add_argument(
         "--redetect", action="store_true", help="run the detector even if detections were recorded"

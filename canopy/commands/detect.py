@@ -9,6 +9,7 @@ from pathlib import Path
 from canopy.errors import UsageError
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "fruit.onnx"
+FLIGHT_UPSCALE = 2.0  # flight frames are detected at twice their size (see flight_detector)
 
 
 def default_model() -> Path:
