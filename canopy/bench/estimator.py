@@ -12,12 +12,11 @@ from actors.estimator.vio import Vio, VioConfig
 from actors.estimator.zupt import ZuptConfig
 from actors.messages import CameraIntrinsics
 from canopy.bench import BenchResult
+from canopy.bench.planner import body_from_camera
 from sim.orchard_gen import build_orchard
 from sim.render import Renderer
 
-# D455-like stereo mount on the body (FLU): camera x right, y down, z forward.
-BODY_FROM_CAMERA = np.eye(4)
-BODY_FROM_CAMERA[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
+BODY_FROM_CAMERA = body_from_camera()  # the forward mount the planner bench uses too
 
 
 def _frames(n: int, intr: CameraIntrinsics):
