@@ -6,6 +6,8 @@ import asyncio
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from actors.messages import Detections, Tracks
 from actors.tracker.actor import TrackerActor
@@ -15,6 +17,7 @@ from actors.tracker.bytetrack import (
     ByteTracker,
     assign,
     iou_matrix,
+    nested_duplicates,
     xyah_to_xyxy,
     xyxy_to_xyah,
 )
@@ -44,6 +47,43 @@ def test_assign_is_optimal_and_gated():
     assert sorted(pairs) == [(0, 1), (1, 0)] and ur == [] and uc == []  # 0.35 beats 0.1 + 0.9
     pairs, ur, uc = assign(np.array([[0.6, 0.7]]), 0.5)
     assert pairs == [] and ur == [0] and uc == [0, 1]
+
+
+def test_nested_duplicates_drop_a_second_box_on_part_of_one_fruit():
+    """Half a fruit boxed inside the whole (IoU 0.5, which NMS at 0.45-0.5 keeps) goes; a neighbour
+    touching it stays; a better small box inside a large weak one removes the large one."""
+    whole, half, neighbour = box(100, 100, 20, 20), np.array([90.0, 90, 100, 110]), box(121, 100, 20, 20)
+    assert iou_matrix(whole[None], half[None])[0, 0] == pytest.approx(0.5)
+    keep = nested_duplicates(np.stack([whole, half, neighbour]), np.array([0.6, 0.5, 0.4]), 0.6)
+    assert keep.tolist() == [True, False, True]
+    keep = nested_duplicates(np.stack([whole, half]), np.array([0.3, 0.7]), 0.6)
+    assert keep.tolist() == [False, True]
+    assert nested_duplicates(np.zeros((0, 4)), np.zeros(0), 0.6).shape == (0,)
+
+
+_boxes = st.lists(
+    st.tuples(*[st.floats(0, 200)] * 2, *[st.floats(1, 60)] * 2, st.floats(0.01, 1.0)), max_size=12
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_boxes)
+def test_nested_duplicates_against_brute_force(rows):
+    """Kept boxes never nest in each other; each dropped box nests in a kept one that scores higher."""
+    b = np.array([[x, y, x + w, y + h] for x, y, w, h, _ in rows]).reshape(-1, 4)
+    s = np.array([r[4] for r in rows])
+    keep = nested_duplicates(b, s, 0.6)
+
+    def nested(i, j):
+        ix = max(0.0, min(b[i, 2], b[j, 2]) - max(b[i, 0], b[j, 0]))
+        iy = max(0.0, min(b[i, 3], b[j, 3]) - max(b[i, 1], b[j, 1]))
+        area = [(b[k, 2] - b[k, 0]) * (b[k, 3] - b[k, 1]) for k in (i, j)]
+        return ix * iy >= 0.6 * min(area)
+
+    kept = np.flatnonzero(keep)
+    assert not any(nested(i, j) for i in kept for j in kept if i < j)
+    for j in np.flatnonzero(~keep):
+        assert any(nested(i, j) and s[i] >= s[j] for i in kept)
 
 
 def test_kalman_learns_constant_velocity():

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from actors.messages import CameraIntrinsics, Odometry
 from actors.reconstruction.assign import assign_trees
-from actors.reconstruction.cluster import cluster_landmarks
+from actors.reconstruction.cluster import cluster_landmarks, seen_views
 from actors.reconstruction.flight import PoseTrack
 from actors.reconstruction.score import FruitTable, score, visible_truth
 from actors.reconstruction.triangulate import (
@@ -46,10 +48,11 @@ def scene(
         keys = tuple(("cam", int(key_of(i, k) if key_of else i)) for i in idx)
         depth = (points[idx] - wc[:3, 3]) @ wc[:3, 2]
         size = np.full(len(idx), 20.0) if radius_m is None else 2 * radius_m * INTR.fx / depth
+        wh = None if radius_m is None else 2 * radius_m * np.stack([INTR.fx / depth, INTR.fy / depth], 1)
         frames.append(
             FrameObservations(
                 f"f{k}", "cam", np.linalg.inv(wc) if poses else None, keys,
-                uv[idx] + rng.normal(0, noise_px, (len(idx), 2)), size,
+                uv[idx] + rng.normal(0, noise_px, (len(idx), 2)), size, wh,
             )
         )  # fmt: skip
     return frames
@@ -76,6 +79,86 @@ def test_broken_tracks_are_joined_and_neighbours_are_not():
     for x, keys in zip(lm.xyz, lm.merged_keys):
         assert {k[1] % 100 for k in keys} == {keys[0][1] % 100}
         assert np.linalg.norm(x - pts[keys[0][1] % 100]) < 0.03
+
+
+def _edit(frames, fn):
+    """Frames with their observations rewritten: fn(k, keys, uv, wh) -> (keys, uv, wh)."""
+    out = []
+    for k, f in enumerate(frames):
+        keys, uv, wh = fn(k, list(f.keys), f.uv.copy(), f.box_wh_px.copy())
+        out.append(replace(f, keys=tuple(keys), uv=uv, box_size_px=wh.mean(axis=1), box_wh_px=wh))
+    return out
+
+
+def test_fragments_of_a_partly_hidden_fruit_are_joined():
+    """After an id switch the fruit shows only its left part: boxes half as wide, centres half a radius
+    off. The tolerance scales with the fruit's size in the image, not the small box, so it joins."""
+    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
+    r = 0.08  # a large fruit: 7 px radius at 3.5 m, so the offsets stand clear of the 2 px floor
+
+    def hide(k, keys, uv, wh):
+        for j, key in enumerate(keys):
+            if key[1] == 0 and k >= 10:
+                keys[j] = ("cam", 100)
+                uv[j, 0] -= 0.5 * wh[j, 0] / 2  # half a radius to the left
+                wh[j, 0] /= 2
+        return keys, uv, wh
+
+    frames = _edit(scene(pts, radius_m=r), hide)
+    lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
+    assert len(lm) == 2 and lm.stats["merged"] == 1
+    joined = [keys for keys in lm.merged_keys if len(keys) == 2]
+    assert sorted(k[1] for k in joined[0]) == [0, 100]
+    strict = TriangulationConfig(fruit_radius_m=r, merge_radius_share=0.1, merge_min_px=0.5)
+    assert len(triangulate_known_poses(frames, {"cam": INTR}, strict)) == 3
+
+
+def test_two_boxes_on_one_fruit_join_and_touching_fruit_stay_apart():
+    """A leaf splits a fruit's outline into two boxes for a few frames (a second track in the same
+    frames): one landmark. Two fruit 2.2 radii apart, always seen together, stay two."""
+    r = 0.08
+    pts = np.array([[0.0, 3.5, 1.0], [0.4, 3.5, 1.3], [0.4 + 2.2 * r, 3.5, 1.3]])
+
+    def split(k, keys, uv, wh):
+        j = [key[1] for key in keys].index(0) if ("cam", 0) in keys else None
+        if j is not None and 8 <= k < 12:
+            half = wh[j, 0] / 4
+            keys.append(("cam", 200))
+            uv = np.vstack([uv, uv[j] + [half, 0]])
+            wh = np.vstack([wh, wh[j] * [0.5, 1]])
+            uv[j, 0] -= half
+            wh[j, 0] /= 2
+        return keys, uv, wh
+
+    frames = _edit(scene(pts, radius_m=r), split)
+    lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
+    assert len(lm) == 3 and lm.stats["merged"] == 1
+    for x, keys in zip(lm.xyz, lm.merged_keys):
+        assert np.linalg.norm(x - pts[keys[0][1] % 200]) < 0.03
+
+
+def test_a_fruit_counts_once_views_show_enough_of_it():
+    """Seen share: box area over the whole fruit's box at the landmark's depth. A fruit only ever seen
+    through a gap (boxes 0.4 x 0.4 of its outline: 16%) is a landmark but shows in no view."""
+    r = 0.04
+    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
+
+    def gap(k, keys, uv, wh):
+        wh[[key[1] == 1 for key in keys]] *= 0.4
+        return keys, uv, wh
+
+    lm = triangulate_known_poses(
+        _edit(scene(pts, radius_m=r), gap), {"cam": INTR}, TriangulationConfig(fruit_radius_m=r)
+    )
+    assert len(lm) == 2
+    share = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
+    np.testing.assert_allclose(share[0], 1.0, atol=0.05)
+    np.testing.assert_allclose(share[1], 0.16, atol=0.01)
+    clusters = cluster_landmarks(lm.xyz, lm.n_obs, r)
+    seen = seen_views(clusters, lm.seen_share, 0.32)
+    counted = clusters.subset(seen >= 3)
+    assert len(counted) == 1 and np.linalg.norm(counted.centres[0] - pts[0]) < 0.03
+    assert sorted(counted.labels.tolist()) == [-1, 0]
 
 
 def test_short_or_unseen_tracks_are_not_landmarks():

@@ -15,13 +15,20 @@ from sklearn.cluster import DBSCAN
 
 @dataclass
 class Clusters:
-    labels: np.ndarray  # (L,) cluster of each landmark
+    labels: np.ndarray  # (L,) cluster of each landmark (-1: in no counted fruit)
     centres: np.ndarray  # (K, 3) weighted mean of each cluster's landmarks
     sizes: np.ndarray  # (K,) landmarks per cluster
     weights: np.ndarray  # (K,) total observations per cluster
 
     def __len__(self) -> int:
         return len(self.centres)
+
+    def subset(self, keep: np.ndarray) -> Clusters:
+        """The clusters where `keep` is True, renumbered; landmarks of the others get label -1."""
+        keep = np.asarray(keep, bool)
+        new = np.full(len(keep) + 1, -1, np.int64)  # the extra slot maps label -1 to -1
+        new[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
+        return Clusters(new[self.labels], self.centres[keep], self.sizes[keep], self.weights[keep])
 
 
 def cluster_landmarks(
@@ -43,3 +50,12 @@ def cluster_landmarks(
     wsum = np.bincount(labels, weights=w, minlength=k)
     sizes = np.bincount(labels, minlength=k)
     return Clusters(labels, sums / wsum[:, None], sizes, wsum)
+
+
+def seen_views(clusters: Clusters, seen_share: list[np.ndarray], min_share: float) -> np.ndarray:
+    """Per cluster, the views (over all its landmarks) whose box showed `min_share` or more of the fruit."""
+    out = np.zeros(len(clusters), np.int64)
+    for label, shares in zip(clusters.labels, seen_share):
+        if label >= 0:
+            out[label] += int(np.sum(np.asarray(shares) >= min_share))
+    return out

@@ -18,7 +18,7 @@ import numpy as np
 
 from actors.messages import Detections, Tracks
 from actors.reconstruction.assign import assign_trees
-from actors.reconstruction.cluster import Clusters, cluster_landmarks
+from actors.reconstruction.cluster import Clusters, cluster_landmarks, seen_views
 from actors.reconstruction.flight import FlightData
 from actors.reconstruction.triangulate import (
     FrameObservations,
@@ -27,7 +27,7 @@ from actors.reconstruction.triangulate import (
     map_without_poses,
     triangulate_known_poses,
 )
-from actors.tracker.bytetrack import ByteTrackConfig, ByteTracker
+from actors.tracker.bytetrack import ByteTrackConfig, ByteTracker, nested_duplicates
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -51,7 +51,14 @@ class CountConfig:
             match_buffer=0.3, track_thresh=0.3, new_track_margin=0.05, fuse_score=False
         )
     )
+    nested_share: float | None = 0.6  # boxes this much inside a better one are the same fruit (None: off)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    # A fruit counts once views show enough of it: `min_seen_views` boxes whose area is at least
+    # `min_seen_share` of the whole fruit's box at its depth. The simulator's truth counts a fruit seen
+    # when 25% of its disc shows in 3 frames; a disc fills pi/4 of its box, so 0.25 * 4 / pi = 0.32. The
+    # detector also finds fruit through gaps in the leaves (a tenth showing) that this leaves out.
+    min_seen_views: int = 3
+    min_seen_share: float = 0.32
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
     pose_slack_ns: int = 50_000_000  # frames this far outside the odometry's span still get a pose
 
@@ -118,6 +125,7 @@ def run_tracker(
     config: ByteTrackConfig,
     class_ids: tuple[int, ...] | None = None,
     progress: Progress = _noop,
+    nested_share: float | None = None,
 ) -> dict[tuple[str, int], Tracks]:
     """One ByteTracker per camera over its frames in time order; frames without detections are empty.
 
@@ -139,6 +147,9 @@ def run_tracker(
         else:
             keep = np.ones(len(det.scores), bool) if class_ids is None else np.isin(det.class_ids, class_ids)
             boxes, scores = det.boxes_xyxy[keep], det.scores[keep]
+            if nested_share is not None and len(scores) > 1:
+                keep = nested_duplicates(boxes, scores, nested_share)
+                boxes, scores = boxes[keep], scores[keep]
         trackers[f.camera].update(boxes, scores)
         progress("tracker", k + 1, n)
     rows: dict[tuple[str, int], list[tuple[int, np.ndarray, float]]] = {}
@@ -210,7 +221,7 @@ def count_flight(
     else:
         raise CountError("the flight has no recorded detections and no detector model was given")
     t1 = time.perf_counter()
-    tracks = run_tracker(flight, detections, cfg.tracker, cfg.class_ids, progress)
+    tracks = run_tracker(flight, detections, cfg.tracker, cfg.class_ids, progress, cfg.nested_share)
     timings["tracker"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -232,6 +243,8 @@ def count_flight(
     t3 = time.perf_counter()
     if landmarks.metric:
         clusters = cluster_landmarks(landmarks.xyz, landmarks.n_obs, cfg.fruit_radius_m, cfg.eps_radii)
+        seen = seen_views(clusters, landmarks.seen_share, cfg.min_seen_share)
+        clusters = clusters.subset(seen >= cfg.min_seen_views)
     else:  # unknown scale: no metric neighbourhood, so every landmark stands for one fruit
         k = len(landmarks)
         clusters = Clusters(
@@ -298,7 +311,8 @@ def write_outputs(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rec = result.landmarks.reconstruction
-    landmark_tree = result.fruit_tree[result.clusters.labels] if len(result.clusters.labels) else []
+    labels = result.clusters.labels
+    landmark_tree = np.where(labels >= 0, result.fruit_tree[np.maximum(labels, 0)], -1) if len(labels) else []
     for pid, tree in zip(sorted(rec.point3D_ids()), landmark_tree):
         rec.point3D(pid).color = tree_colour(int(tree))
     model_dir = out / "model"

@@ -35,7 +35,7 @@ class TriangulationConfig:
     merge_fragments: bool = True  # join landmarks that one point explains (broken tracks of one fruit)
     merge_search_m: float = 0.5  # only landmarks this close are tried
     merge_min_px: float = 2.0  # reprojection tolerance of a join: at least this,
-    merge_box_fraction: float = 0.3  # or this share of the box size
+    merge_radius_share: float = 0.7  # or this share of the fruit's radius in the image at the point's depth
     merge_fit_share: float = 0.9  # of the observations
     seed: int = 0  # RANSAC seed, for repeatable counts
     # monocular depth prior from the box size, for tracks whose rays meet at a small angle
@@ -73,6 +73,9 @@ class Landmarks:
     merged_keys: list[list[tuple[str, int]]] = field(default_factory=list)  # all tracks of each landmark
     metric: bool = True  # False after incremental mapping without poses (unknown scale)
     stats: dict = field(default_factory=dict)
+    # per landmark, each observation's box area over that of the whole fruit at the landmark's depth
+    # (with poses only): how much of the fruit each view showed
+    seen_share: list[np.ndarray] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -112,8 +115,8 @@ def _tri_angle_deg(centres: np.ndarray, xyz: np.ndarray) -> float:
     return float(np.degrees(np.arccos(cos.min()))) if len(rays) > 1 else 0.0
 
 
-def _angular_sizes(frames: list[FrameObservations], rec) -> dict[tuple[int, int], float]:
-    """Per observation, the box's larger side as an angle (rad): width / fx or height / fy."""
+def _box_angles(frames: list[FrameObservations], rec) -> dict[tuple[int, int], tuple[float, float]]:
+    """Per observation, the box's width and height as angles (rad): width / fx, height / fy."""
     out = {}
     for image_id, f in enumerate(frames, start=1):
         fx, fy = rec.camera(rec.image(image_id).camera_id).calibration_matrix()[[0, 1], [0, 1]]
@@ -123,7 +126,7 @@ def _angular_sizes(frames: list[FrameObservations], rec) -> dict[tuple[int, int]
             else np.asarray(f.box_wh_px, np.float64).reshape(-1, 2)
         )
         for j, (w, h) in enumerate(wh):
-            out[(image_id, j)] = float(max(w / fx, h / fy))
+            out[(image_id, j)] = (float(w / fx), float(h / fy))
     return out
 
 
@@ -237,7 +240,6 @@ def triangulate_known_poses(
     opts.ransac.max_error = float(np.radians(cfg.ransac_max_error_deg))
     opts.ransac.random_seed = int(cfg.seed)
     opts.min_tri_angle = float(np.radians(cfg.min_tri_angle_deg))
-    box = {(i + 1, j): float(sz) for i, f in enumerate(frames) for j, sz in enumerate(f.box_size_px)}
 
     def solve(obs: list[tuple[int, int]]):
         """RANSAC triangulation of these observations -> (xyz, inlier observations) or None."""
@@ -251,20 +253,29 @@ def triangulate_known_poses(
         inl = np.asarray(res["inliers"], dtype=bool)
         return np.asarray(res["xyz"], dtype=np.float64), [o for o, ok in zip(obs, inl) if ok]
 
-    def fits(xyz: np.ndarray, obs: list[tuple[int, int]]) -> bool:
-        """Nearly every observation (`merge_fit_share`) reprojects within its tolerance (a share of its
-        box size, at least `merge_min_px`): partly hidden fruit have box centres off their centre."""
-        good = 0
+    def fits(xyz: np.ndarray, obs: list[tuple[int, int]], must: frozenset = frozenset()) -> bool:
+        """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
+        within its tolerance: a share of the fruit's radius as it would look at the point's depth (at
+        least `merge_min_px`). The centre of a box on any visible part of a fruit lies within its
+        outline; a partly hidden fruit's box is small and off its centre, so the tolerance scales with
+        the whole fruit, not with the box."""
+        good = []
         for image_id, idx in obs:
             im = rec.image(image_id)
             uv = im.project_point(xyz)
             if uv is None:
                 return False
-            tol = max(cfg.merge_min_px, cfg.merge_box_fraction * box[(image_id, idx)])
-            good += np.linalg.norm(np.asarray(uv) - im.points2D[idx].xy) <= tol
-        return good >= cfg.merge_fit_share * len(obs)
+            z = (im.cam_from_world() * xyz)[2]
+            f = float(np.sqrt(np.prod(rec.camera(im.camera_id).calibration_matrix()[[0, 1], [0, 1]])))
+            tol = max(cfg.merge_min_px, cfg.merge_radius_share * f * cfg.fruit_radius_m / max(z, 1e-6))
+            ok = np.linalg.norm(np.asarray(uv) - im.points2D[idx].xy) <= tol
+            if not ok and image_id in must:
+                return False
+            good.append(ok)
+        return sum(good) >= cfg.merge_fit_share * len(obs)
 
-    angular = _angular_sizes(frames, rec)
+    box_angles = _box_angles(frames, rec)
+    angular = {o: max(wh) for o, wh in box_angles.items()}  # the larger side
     prior = _DepthPrior(rec, angular, cfg)
     strong_deg = cfg.prior_below_deg if cfg.depth_prior else 0.0
     min_obs = cfg.min_observations
@@ -353,7 +364,19 @@ def triangulate_known_poses(
             add(c)
     lm = _collect(rec, point_key, cfg, metric=True, stats=stats, prior_pids=prior_pids)
     lm.merged_keys = [point_keys.get(pid, [k]) for pid, k in zip(lm.point_ids, lm.keys)]
+    lm.seen_share = [_seen_shares(rec, pid, box_angles, cfg.fruit_radius_m) for pid in lm.point_ids]
     return lm
+
+
+def _seen_shares(rec, pid: int, box_angles: dict, radius_m: float) -> np.ndarray:
+    """Box area of each observation of point `pid` over the box of a whole fruit of `radius_m` there."""
+    p = rec.point3D(pid)
+    out = []
+    for el in p.track.elements:
+        z = (rec.image(el.image_id).cam_from_world() * p.xyz)[2]
+        w, h = box_angles[(el.image_id, el.point2D_idx)]
+        out.append(w * h / (2.0 * radius_m / z) ** 2)
+    return np.array(out)
 
 
 def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lambda c: 0.0) -> int:
@@ -362,9 +385,10 @@ def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lamb
     `solve(obs)` gives (xyz, inlier obs, whether the depth prior placed it) or None.
 
     Two candidates nearer than `search_m` (or the reach of a depth-prior candidate, which is uncertain
-    along its rays) are joined, nearest pairs first, when they share no frame
-    (one fruit has one box per frame) and one point explains all their observations. Returns the
-    number of joins; `cands` is edited in place.
+    along its rays) are joined, nearest pairs first, when one point explains all their observations.
+    In a frame that both saw, each box must fit: two boxes on one fruit (its halves either side of a
+    leaf) are close enough for that, two fruit side by side are not. Returns the number of joins;
+    `cands` is edited in place.
     """
     joins = 0
     while True:
@@ -383,11 +407,10 @@ def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lamb
             if d[i, j] > max(r[i], r[j]):
                 continue
             a, b = cands[i], cands[j]
-            if {im for im, _ in a["obs"]} & {im for im, _ in b["obs"]}:
-                continue
+            shared = frozenset({im for im, _ in a["obs"]} & {im for im, _ in b["obs"]})
             union = sorted(a["obs"] + b["obs"])
             got = solve(union)
-            if got is None or len(got[1]) < len(union) or not fits(got[0], union):
+            if got is None or len(got[1]) < len(union) or not fits(got[0], union, shared):
                 continue
             best = (i, j, got)
             break

@@ -76,19 +76,41 @@ def buffered(b: np.ndarray, share: float) -> np.ndarray:
     return b + np.concatenate([-pad, pad], axis=1)
 
 
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(len(a), len(b)) intersection over union of xyxy boxes."""
+def _overlaps(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairwise intersection areas of xyxy boxes, and the areas of `a` and of `b`."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
     tl = np.maximum(a[:, None, :2], b[None, :, :2])
     br = np.minimum(a[:, None, 2:], b[None, :, 2:])
     inter = np.prod(np.clip(br - tl, 0, None), axis=2)
     area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
     area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
+    return inter, area_a, area_b
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) intersection over union of xyxy boxes."""
+    inter, area_a, area_b = _overlaps(a, b)
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def nested_duplicates(boxes: np.ndarray, scores: np.ndarray, share: float) -> np.ndarray:
+    """Mask of boxes to keep: a box sharing `share` or more of the smaller one's area with a better-scoring
+    kept box goes.
+
+    A detector can put a second box on part of one fruit (its visible half, beside a leaf) that IoU-based
+    NMS keeps, since a small box inside a large one has a low IoU; one fruit has one box per frame.
+    """
+    inter, area, _ = _overlaps(boxes, boxes)
+    nested = inter >= share * np.maximum(np.minimum(area[:, None], area[None, :]), 1e-12)
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    keep = np.ones(len(area), bool)
+    for k, i in enumerate(order):  # greedy, best first, as in NMS
+        if keep[i]:
+            later = order[k + 1 :]
+            keep[later[nested[i, later]]] = False
+    return keep
 
 
 def assign(cost: np.ndarray, thresh: float) -> tuple[list[tuple[int, int]], list[int], list[int]]:
