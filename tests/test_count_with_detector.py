@@ -1,0 +1,37 @@
+"""Issue 6 (a) with the shipped detector in place of the renderer's ideal boxes.
+
+The same small orange tree and passes as tests/test_count_acceptance.py, rendered at 640 x 480 (the size
+the model learnt rendered fruit at) and detected at twice that size, as `canopy count` does. Not yet the
+acceptance (exactly 12): measured 15 counted, precision 0.80, recall 1.00 (was 19 and 0.63 before nested
+boxes were dropped, fragments joined at a share of the fruit's radius and the seen rule). The three
+extras: a partly hidden fruit's track fragment placed 20 cm off, two tracks of one fruit 7 cm apart,
+and a 3-frame false positive. This guards the whole chain, pixels to count, against regressions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+from test_count_acceptance import ORANGE_COUNT, STEP_M
+from test_count_scenes import fly, side_passes, small_orange_tree
+
+from actors.reconstruction.count import count_flight
+from actors.reconstruction.score import score, visible_truth
+from canopy.commands.detect import FLIGHT_UPSCALE, flight_detector
+
+
+@pytest.mark.slow
+def test_small_tree_with_the_shipped_detector():
+    orch = small_orange_tree(12)
+    pts, yaw = side_passes((-1.1, 1.1), 0.0, 1.8, 1.4, STEP_M)
+    sim = fly(orch, pts, yaw, width=640, height=480, render_images=True)
+    detector = flight_detector(None, None, 640, FLIGHT_UPSCALE)
+    flight = replace(sim.flight, detections=None)  # counting must run the detector on the pixels
+    result = count_flight(flight, ORANGE_COUNT, detect=detector.detect)
+    gt = visible_truth([ft.fruit_ids for ft in sim.frame_truth], 3)
+    s = score(result.fruit_xyz, result.fruit_tree, sim.table, gt)
+    print(f"count {result.count}, {s}, timings {result.timings_s}")
+    assert s["ground_truth"] == 12
+    assert s["recall"] == 1.0 and s["precision"] >= 0.75 and result.count <= 16
+    assert s["tree_accuracy"] == 1.0
