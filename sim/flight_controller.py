@@ -421,7 +421,7 @@ class SimFlightController:
         y_des /= np.linalg.norm(y_des)
         x_des = np.cross(y_des, z_des)
         r_des = np.stack([x_des, y_des, z_des], axis=1)
-        q_des = _quat_from_matrix(r_des)
+        q_des = frames.quat_from_matrix(r_des)
         r = frames.quat_to_matrix([quad.qw, quad.qx, quad.qy, quad.qz])
         self.thrust_n = float(force @ r[:, 2])
         self.rates_sp_flu = self._attitude_rates(quad, q_des)
@@ -570,22 +570,3 @@ class SimFlightController:
 def _message_name(msg_id: int) -> str | None:
     cls = mavlink.mavlink_map.get(int(msg_id))
     return None if cls is None else cls.msgname
-
-
-def _quat_from_matrix(r: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) of a rotation matrix (Shepperd's method, the numerically safe branch)."""
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    return q / np.linalg.norm(q)

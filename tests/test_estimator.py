@@ -8,10 +8,10 @@ from vio_scenario import BODY_FROM_CAMERA, Motion
 from actors.estimator.features import FrameFeatures
 from actors.estimator.imu_state import FilterState
 from actors.estimator.msckf import Observation, StereoRig, _views, feature_jacobian, triangulate
-from actors.estimator.so3 import exp_so3, matrix_to_quat
+from actors.estimator.so3 import exp_so3
 from actors.estimator.vio import Vio, VioConfig
 from actors.estimator.zupt import ZuptConfig
-from actors.frames import quat_to_matrix
+from actors.frames import quat_from_matrix, quat_to_matrix
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
 from sim.imu import ImuConfig, ImuModel, ImuNoise
@@ -177,4 +177,4 @@ def test_rendered_flight_down_a_row_gap():
     pos = np.array([s.position_m for s in flight["truth"]])
     dist = np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()
     assert np.sqrt(np.mean(err**2)) < 0.015 * dist
-    assert matrix_to_quat(vio.state.rotation)[0] > 0.99
+    assert quat_from_matrix(vio.state.rotation)[0] > 0.99

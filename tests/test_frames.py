@@ -132,3 +132,17 @@ def test_scalar_fast_paths_match(q, v):
     np.testing.assert_allclose(frames.frd_to_flu_xyz(*v), frames.frd_to_flu(v))
     np.testing.assert_allclose(frames.ned_to_enu_xyz(*v), frames.ned_to_enu(v))
     assert abs(frames.attitude_euler_ned_wxyz(*rot_x(D10))[0] - 0.1745) < 1e-4
+
+
+@given(quats)
+def test_quat_from_matrix_inverts_quat_to_matrix(q):
+    """Every branch of Shepperd's method (the trace and each diagonal largest) comes back to +-q, w >= 0."""
+    got = frames.quat_from_matrix(frames.quat_to_matrix(q))
+    assert min(np.abs(got - q).max(), np.abs(got + q).max()) < 1e-9
+    assert got[0] >= 0 and abs(np.linalg.norm(got) - 1.0) < 1e-12
+
+
+def test_quat_from_matrix_half_turns():
+    for axis in np.eye(3):
+        r = 2.0 * np.outer(axis, axis) - np.eye(3)  # a half turn about the axis: trace -1
+        np.testing.assert_allclose(frames.quat_from_matrix(r), np.concatenate([[0.0], axis]), atol=1e-12)

@@ -14,7 +14,7 @@ import pytest
 
 from actors.controller.actor import ControllerActor
 from actors.controller.geometric import ControllerConfig, quat_to_matrix
-from actors.estimator.so3 import matrix_to_quat
+from actors.frames import quat_from_matrix
 from actors.messages import DepthFrame, Odometry, RateThrustSetpoint
 from actors.planner.actor import PlannerActor
 from canopy.bench.planner import body_from_camera, default_intrinsics, orchard_scene
@@ -60,7 +60,7 @@ class Vehicle(Actor):
             self.trail.append(self.p.copy())
             await self.odom.send(
                 Odometry(
-                    now, self.p.copy(), matrix_to_quat(self.R), self.v.copy(), self.w.copy(), None, "truth"
+                    now, self.p.copy(), quat_from_matrix(self.R), self.v.copy(), self.w.copy(), None, "truth"
                 )
             )
 
@@ -75,7 +75,7 @@ class DepthCamera(Actor):
 
     async def tick(self):
         wfb = np.eye(4)
-        wfb[:3, :3] = quat_to_matrix(matrix_to_quat(self.vehicle.R))
+        wfb[:3, :3] = quat_to_matrix(quat_from_matrix(self.vehicle.R))
         wfb[:3, 3] = self.vehicle.p
         d = self.scene.render(wfb @ self.bfc, self.k)
         await self.depth.send(DepthFrame(self.clock.now_ns(), d, self.k, self.bfc))

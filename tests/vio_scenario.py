@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from actors.estimator.so3 import matrix_to_quat
+from actors.frames import quat_from_matrix
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
 from sim.imu import ImuConfig, ImuModel, ImuNoise
@@ -68,7 +68,7 @@ class Motion:
         a = (p2 - 2 * p1 + p0) / (h * h)
         dr = r1.T @ (r2 - r0) / (2 * h)
         w = np.array([dr[2, 1], dr[0, 2], dr[1, 0]])
-        return TrueState(int(round(t * 1e9)), p1, matrix_to_quat(r1), v, a, w, np.zeros(3))
+        return TrueState(int(round(t * 1e9)), p1, quat_from_matrix(r1), v, a, w, np.zeros(3))
 
 
 def make_flight(seed=0, duration_s=8.0, noise=True, image_hz=15.0, imu_hz=400.0, width=320, height=240):

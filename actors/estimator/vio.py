@@ -15,8 +15,8 @@ import numpy as np
 from actors.estimator.features import FrameFeatures, StereoTracker, TrackerConfig
 from actors.estimator.imu_state import GRAVITY, IMU_DIM, FilterState, ImuNoiseModel
 from actors.estimator.msckf import Observation, StereoRig, UpdateStats, msckf_update
-from actors.estimator.so3 import matrix_to_quat
 from actors.estimator.zupt import RestDetector, ZuptConfig, zupt_update
+from actors.frames import quat_from_matrix
 from actors.messages import CameraIntrinsics
 
 
@@ -207,4 +207,4 @@ class Vio:
         gyro = self._last_imu[1] if self._last_imu is not None else np.zeros(3)
         idx = np.r_[6:9, 3:6, 0:3]
         cov = st.cov[np.ix_(idx, idx)]
-        return st.position.copy(), matrix_to_quat(st.rotation), st.velocity.copy(), gyro - st.gyro_bias, cov
+        return st.position.copy(), quat_from_matrix(st.rotation), st.velocity.copy(), gyro - st.gyro_bias, cov
