@@ -244,8 +244,10 @@ def count_flight(
     if landmarks.metric:
         clusters = cluster_landmarks(landmarks.xyz, landmarks.n_obs, cfg.fruit_radius_m, cfg.eps_radii)
         seen = seen_views(clusters, landmarks.seen_share, cfg.min_seen_share)
+        glimpsed = int(np.sum(seen < cfg.min_seen_views))  # reported: fruit seen, but never well enough
         clusters = clusters.subset(seen >= cfg.min_seen_views)
     else:  # unknown scale: no metric neighbourhood, so every landmark stands for one fruit
+        glimpsed = 0
         k = len(landmarks)
         clusters = Clusters(
             np.arange(k), landmarks.xyz.copy(), np.ones(k, np.int64), landmarks.n_obs.astype(float)
@@ -267,6 +269,7 @@ def count_flight(
     stats = dict(landmarks.stats)
     stats["track_keys"] = int(len({k for o in obs for k in o.keys}))
     stats["images"] = int(len(obs))
+    stats["glimpsed_not_counted"] = glimpsed
     return CountResult(
         count=int(len(clusters)),
         fruit_xyz=clusters.centres,

@@ -125,6 +125,8 @@ def main(args: argparse.Namespace) -> int:
     paths = write_outputs(result, args.out, flight, extra)
     summary = json.loads(paths["count"].read_text())
     line = f"{summary['count']} fruit on {len(flight.trees)} trees from {summary['frames']} frames"
+    if summary["stats"].get("glimpsed_not_counted"):
+        line += f" ({summary['stats']['glimpsed_not_counted']} more only glimpsed, not counted)"
     if truth is not None:
         line += (
             f"; ground truth {summary['ground_truth']} (error {summary['error_pct']:+.1f}%, "
