@@ -14,7 +14,7 @@ from actors.controller.geometric import (
     quat_to_matrix,
     reference_from_trajectory,
 )
-from actors.estimator.so3 import matrix_to_quat
+from actors.frames import quat_from_matrix
 from actors.messages import Trajectory
 from actors.planner.primitives import min_jerk
 
@@ -47,7 +47,7 @@ def test_flatness_thrust_and_rates_along_a_trajectory():
         ref = ref_at(t)
         f = law.desired_thrust_vector(ref, ref.position_m, ref.velocity_mps)
         Rd = law.desired_attitude(f, 0.3)
-        thrust, rates = law.compute(ref, ref.position_m, ref.velocity_mps, matrix_to_quat(Rd))
+        thrust, rates = law.compute(ref, ref.position_m, ref.velocity_mps, quat_from_matrix(Rd))
         acc = ref.acceleration_mps2 + [0, 0, G]
         assert abs(thrust - cfg.mass_kg * np.linalg.norm(acc)) < 1e-6
 
@@ -78,7 +78,7 @@ def _simulate(traj: Trajectory, p0, v0, yaw0, seconds, cfg=None, rate_tau_s=0.03
         t_ns = int(round(i * dt * 1e9))
         if i % ctrl_every == 0:
             ref = reference_from_trajectory(traj, t_ns)
-            thrust, cmd = law.compute(ref, p, v, matrix_to_quat(R))
+            thrust, cmd = law.compute(ref, p, v, quat_from_matrix(R))
             errors.append(np.linalg.norm(ref.position_m - p))
         w += (cmd - w) * dt / rate_tau_s
         acc = R[:, 2] * thrust / cfg.mass_kg - [0, 0, G]
@@ -126,5 +126,5 @@ def test_quaternion_matrix_round_trip():
         q /= np.linalg.norm(q)
         R = quat_to_matrix(q)
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
-        q2 = matrix_to_quat(R)
+        q2 = quat_from_matrix(R)
         assert abs(abs(q @ q2) - 1) < 1e-9

@@ -151,12 +151,12 @@ class Hover:
         (p0, a0), (p1, a1), (p2, a2) = motion(t - h), motion(t), motion(t + h)
         from vio_scenario import euler_matrix
 
-        from actors.estimator.so3 import matrix_to_quat
+        from actors.frames import quat_from_matrix
 
         return TrueState(
             int(round(t * 1e9)),
             p1,
-            matrix_to_quat(euler_matrix(*a1)),
+            quat_from_matrix(euler_matrix(*a1)),
             (p2 - p0) / (2 * h),
             (p2 - 2 * p1 + p0) / (h * h),
             (a2 - a0) / (2 * h),  # small angles: the body rate is the rate of the Euler angles

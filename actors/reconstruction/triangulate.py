@@ -313,7 +313,7 @@ def triangulate_known_poses(
         got, strong = solve_strong(obs, cfg.min_observations)
         if strong:
             cands.append({"keys": [key], "xyz": got[0], "obs": got[1], "prior": False})
-        elif cfg.depth_prior:
+        elif cfg.depth_prior and len(obs) >= cfg.prior_min_observations:
             weak.append((key, obs, None if got is None else got[0]))
     if cfg.depth_prior:
         wide = [(c["xyz"], c["obs"]) for c in cands if angle(c["xyz"], c["obs"]) >= cfg.calibrate_above_deg]
