@@ -44,7 +44,11 @@ class TriangulationConfig:
     fruit_radius_cv: float = 0.08  # its spread (coefficient of variation)
     prior_below_deg: float = 10.0  # tracks whose rays meet under this angle get the prior
     calibrate_above_deg: float = 20.0  # tracks above this calibrate box size against depth
-    prior_min_observations: int = 2  # with the prior, two frames give a position
+    # Frames a track needs for the prior to place it. Short tracks placed by the prior are the least
+    # sure (rendered acceptance flights: with ideal boxes 3 of 5 three-frame ones landed 9-15 cm off; with
+    # the detector's, a 3-frame false positive 64 cm off), but 4 loses fruit seen in 3 frames only
+    # (ideal boxes at 256 x 192, row of 5, seed 0: -7.1% instead of within 5%).
+    prior_min_observations: int = 2
     reproj_sigma_px: float = 1.0  # box-centre noise in the prior-weighted solve
 
 
