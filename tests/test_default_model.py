@@ -19,7 +19,7 @@ from canopy.train.data import APPLE_DATA
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "fruit.onnx"
-RENDERED_RECALL, RENDERED_PRECISION = 0.6, 0.65  # measured 0.75 and 0.82 on 60 boxes
+RENDERED_RECALL, RENDERED_PRECISION = 0.7, 0.7  # measured 0.82, 0.85 on 60 boxes (previous model 0.75, 0.82)
 
 
 def _meta() -> dict:
@@ -110,7 +110,7 @@ def test_finds_real_apples_on_held_out_photos():
 
 
 def test_finds_rendered_fruit_in_an_orchard_it_never_saw(tmp_path):
-    """Flight-sized frames (640 x 480) of a new orchard (dataset seed 5; training used seeds 0 and 1),
+    """Flight-sized frames (640 x 480) of a new orchard (dataset seed 5; training used seeds 0, 1 and 2),
     seen at 2x as `canopy count` runs them."""
     from canopy.commands.detect import flight_detector
     from sim.dataset import DatasetConfig, build_dataset
