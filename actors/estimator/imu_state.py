@@ -127,15 +127,19 @@ class FilterState:
             c.rotation = orthonormalize(c.rotation @ exp_so3(dx[i : i + 3]))
             c.position = c.position + dx[i + 3 : i + 6]
 
-    def ekf_update(self, h: np.ndarray, r: np.ndarray, sigma) -> None:
+    def ekf_update(self, h: np.ndarray, r: np.ndarray, sigma, max_gamma: float | None = None) -> bool:
         """A linear update with independent measurement noise (one sigma, or one per row); Joseph form
-        keeps P symmetric and positive."""
+        keeps P symmetric and positive. With `max_gamma`, a residual whose Mahalanobis norm r^T S^-1 r
+        exceeds it is refused (False) and the state left alone."""
         self.flush()
         p = self.cov
         var = np.broadcast_to(np.square(np.asarray(sigma, float)), (len(r),))
         s = h @ p @ h.T + np.diag(var)
+        if max_gamma is not None and float(r @ np.linalg.solve(s, r)) > max_gamma:
+            return False
         k = np.linalg.solve(s, h @ p).T
         self.correct(k @ r)
         ikh = np.eye(p.shape[0]) - k @ h
         p = ikh @ p @ ikh.T + (k * var) @ k.T
         self.cov = 0.5 * (p + p.T)
+        return True

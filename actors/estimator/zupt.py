@@ -108,9 +108,4 @@ def zupt_update(state: FilterState, w: Window, noise: ImuNoiseModel, config: Zup
     sg = noise.gyro_noise_density * np.sqrt(w.rate_hz / w.n)  # sigma of a mean of n samples
     sa = noise.accel_noise_density * np.sqrt(w.rate_hz / w.n)
     sigma = np.r_[np.full(3, config.velocity_sigma_mps), np.full(3, sg), np.full(3, sa)]
-    state.flush()
-    s = h @ state.cov @ h.T + np.diag(sigma**2)
-    if float(r @ np.linalg.solve(s, r)) > chi2_threshold(config.chi2_prob, len(r)):
-        return False
-    state.ekf_update(h, r, sigma)
-    return True
+    return state.ekf_update(h, r, sigma, max_gamma=chi2_threshold(config.chi2_prob, len(r)))
