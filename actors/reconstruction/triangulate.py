@@ -257,6 +257,14 @@ def triangulate_known_poses(
         inl = np.asarray(res["inliers"], dtype=bool)
         return np.asarray(res["xyz"], dtype=np.float64), [o for o, ok in zip(obs, inl) if ok]
 
+    # a fit's tolerance at 1 m depth, per camera: `merge_radius_share` of the fruit's radius in pixels
+    focal_px = {
+        cid: np.sqrt(np.prod(cam.calibration_matrix()[[0, 1], [0, 1]])) for cid, cam in rec.cameras.items()
+    }
+    radius_px_at_1m = {
+        cid: cfg.merge_radius_share * cfg.fruit_radius_m * float(f) for cid, f in focal_px.items()
+    }
+
     def fits(xyz: np.ndarray, obs: list[tuple[int, int]], must: frozenset = frozenset()) -> bool:
         """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
         within its tolerance: a share of the fruit's radius as it would look at the point's depth (at
@@ -270,8 +278,7 @@ def triangulate_known_poses(
             if uv is None:
                 return False
             z = (im.cam_from_world() * xyz)[2]
-            f = float(np.sqrt(np.prod(rec.camera(im.camera_id).calibration_matrix()[[0, 1], [0, 1]])))
-            tol = max(cfg.merge_min_px, cfg.merge_radius_share * f * cfg.fruit_radius_m / max(z, 1e-6))
+            tol = max(cfg.merge_min_px, radius_px_at_1m[im.camera_id] / max(z, 1e-6))
             ok = np.linalg.norm(np.asarray(uv) - im.points2D[idx].xy) <= tol
             if not ok and image_id in must:
                 return False
