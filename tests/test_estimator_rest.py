@@ -4,11 +4,12 @@ then one stray feature track at takeoff that the grown covariance let through)."
 
 import cv2
 import numpy as np
-from vio_scenario import BODY_FROM_CAMERA, Motion
+from vio_scenario import BODY_FROM_CAMERA, Motion, euler_matrix
 
 from actors.estimator.features import FrameFeatures, StereoTracker
 from actors.estimator.vio import Vio, VioConfig
 from actors.estimator.zupt import ZuptConfig
+from actors.frames import quat_from_matrix
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
 from sim.imu import ImuConfig, ImuModel, ImuNoise
@@ -149,10 +150,6 @@ class Hover:
 
         h = 1e-4
         (p0, a0), (p1, a1), (p2, a2) = motion(t - h), motion(t), motion(t + h)
-        from vio_scenario import euler_matrix
-
-        from actors.frames import quat_from_matrix
-
         return TrueState(
             int(round(t * 1e9)),
             p1,
