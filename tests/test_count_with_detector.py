@@ -1,11 +1,10 @@
-"""Issue 6 (a) with the shipped detector in place of the renderer's ideal boxes.
+"""Issue 6 (a) with the shipped detector in place of the renderer's ideal boxes: exactly 12.
 
 The same small orange tree and passes as tests/test_count_acceptance.py, rendered at 640 x 480 (the size
-the model learnt rendered fruit at) and detected at twice that size, as `canopy count` does. Not yet the
-acceptance (exactly 12): measured 13 counted, precision 0.92, recall 1.00 (the previous model: 15 and
-0.80; before nested boxes were dropped, fragments joined at a share of the fruit's radius and the seen
-rule: 19 and 0.63). The one extra is a 3-frame false positive that the box-size depth prior places 64 cm
-from any fruit. This guards the whole chain, pixels to count, against regressions.
+the model learnt rendered fruit at) and detected at twice that size, as `canopy count` does: the whole
+chain, pixels to count. Before views were judged by their fruit pixels too, 13 (a patch of sunlit soil
+the detector scored 0.51 in 3 frames); before nested boxes were dropped, fragments joined at a share of
+the fruit's radius and the seen rule, 19.
 """
 
 from __future__ import annotations
@@ -33,5 +32,6 @@ def test_small_tree_with_the_shipped_detector():
     s = score(result.fruit_xyz, result.fruit_tree, sim.table, gt)
     print(f"count {result.count}, {s}, timings {result.timings_s}")
     assert s["ground_truth"] == 12
-    assert s["recall"] == 1.0 and s["precision"] >= 0.85 and result.count <= 14
+    assert result.count == 12 and s["recall"] == 1.0 and s["precision"] == 1.0
+    assert result.stats["fruit_colour"]
     assert s["tree_accuracy"] == 1.0

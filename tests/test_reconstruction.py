@@ -161,6 +161,22 @@ def test_a_fruit_counts_once_views_show_enough_of_it():
     assert sorted(counted.labels.tolist()) == [-1, 0]
 
 
+def test_a_view_shows_no_more_of_a_fruit_than_its_fruit_pixels():
+    """Whole-fruit boxes on both points; the second's boxes hold fruit pixels for a tenth of its disc
+    (a fruit behind a lattice of leaves, or soil the detector took for one): its share is that tenth,
+    while the first, whose boxes hold its whole disc in fruit pixels, keeps the box's share of 1."""
+    r = 0.04
+    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
+    frames = []
+    for f in scene(pts, radius_m=r):
+        disc = np.pi * (f.box_wh_px[:, 0] / 2) * (f.box_wh_px[:, 1] / 2)  # px of the whole fruit's disc
+        frames.append(replace(f, fruit_px=np.where([k[1] == 1 for k in f.keys], 0.1, 1.0) * disc))
+    lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
+    share = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
+    np.testing.assert_allclose(share[0], 1.0, atol=0.05)
+    np.testing.assert_allclose(share[1], 0.1, atol=0.01)
+
+
 def test_short_or_unseen_tracks_are_not_landmarks():
     pts = np.array([[0.0, 3.5, 1.0]])
     no_prior = TriangulationConfig(depth_prior=False)

@@ -20,6 +20,7 @@ from actors.messages import Detections, Tracks
 from actors.reconstruction.assign import assign_trees
 from actors.reconstruction.cluster import Clusters, cluster_landmarks, seen_views
 from actors.reconstruction.flight import FlightData
+from actors.reconstruction.fruit_pixels import flight_fruit_pixels
 from actors.reconstruction.triangulate import (
     FrameObservations,
     Landmarks,
@@ -59,6 +60,10 @@ class CountConfig:
     # detector also finds fruit through gaps in the leaves (a tenth showing) that this leaves out.
     min_seen_views: int = 3
     min_seen_share: float = 0.32
+    # ... and no view shows more of a fruit than its fruit-coloured pixels (a colour model learnt from
+    # the flight's confident boxes): a box on sunlit soil shows none (issue 6 (a) with the shipped
+    # detector: the one extra, 13 -> 12). Needs the images; without them the box alone decides.
+    fruit_colour: bool = True
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
     pose_slack_ns: int = 50_000_000  # frames this far outside the odometry's span still get a pose
 
@@ -172,9 +177,14 @@ def run_tracker(
 
 
 def frame_observations(
-    flight: FlightData, tracks: dict[tuple[str, int], Tracks], use_poses: bool, slack_ns: int = 0
+    flight: FlightData,
+    tracks: dict[tuple[str, int], Tracks],
+    use_poses: bool,
+    slack_ns: int = 0,
+    fruit_px: dict[tuple[str, int], np.ndarray] | None = None,
 ) -> list[FrameObservations]:
-    """COLMAP images: one per frame with tracked boxes (and a pose when `use_poses`)."""
+    """COLMAP images: one per frame with tracked boxes (and a pose when `use_poses`), with each box's
+    fruit pixels where `fruit_px` has them."""
     pose_track = flight.poses() if use_poses else None
     out = []
     for f in flight.frames:
@@ -194,8 +204,11 @@ def frame_observations(
         wh = np.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], axis=1)
         size = wh.mean(axis=1)
         keys = tuple((f.camera, int(i)) for i in t.track_ids)
+        px = None if fruit_px is None else fruit_px.get((f.camera, f.stamp_ns))
         out.append(
-            FrameObservations(f"{f.camera}/{f.stamp_ns}.png", f.camera, cam_from_world, keys, uv, size, wh)
+            FrameObservations(
+                f"{f.camera}/{f.stamp_ns}.png", f.camera, cam_from_world, keys, uv, size, wh, px
+            )
         )
     return out
 
@@ -223,11 +236,18 @@ def count_flight(
     t1 = time.perf_counter()
     tracks = run_tracker(flight, detections, cfg.tracker, cfg.class_ids, progress, cfg.nested_share)
     timings["tracker"] = time.perf_counter() - t1
+    fruit_px = None
+    if cfg.fruit_colour and flight.has_images:
+        t_px = time.perf_counter()
+        progress("fruit pixels", 0, 1)
+        fruit_px = flight_fruit_pixels(flight.frames, detections, tracks)
+        timings["fruit_pixels"] = time.perf_counter() - t_px
+        progress("fruit pixels", 1, 1)
 
     t2 = time.perf_counter()
     progress("triangulation", 0, 1)
     if flight.has_poses:
-        obs = frame_observations(flight, tracks, True, cfg.pose_slack_ns)
+        obs = frame_observations(flight, tracks, True, cfg.pose_slack_ns, fruit_px)
         tri = replace(cfg.triangulation, fruit_radius_m=cfg.fruit_radius_m)  # the depth prior's radius
         landmarks = triangulate_known_poses(obs, {n: c.intrinsics for n, c in flight.cameras.items()}, tri)
     else:
@@ -269,6 +289,7 @@ def count_flight(
     stats = dict(landmarks.stats)
     stats["track_keys"] = int(len({k for o in obs for k in o.keys}))
     stats["images"] = int(len(obs))
+    stats["fruit_colour"] = fruit_px is not None  # whether views were also judged by their fruit pixels
     stats["glimpsed_not_counted"] = glimpsed
     return CountResult(
         count=int(len(clusters)),

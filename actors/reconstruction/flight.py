@@ -67,6 +67,10 @@ class FlightData:
                 )
 
     @property
+    def has_images(self) -> bool:
+        return bool(self.frames) and all(f.load is not None for f in self.frames)
+
+    @property
     def has_poses(self) -> bool:
         return len(self.odometry) >= 1
 

@@ -63,6 +63,7 @@ class FrameObservations:
     uv: np.ndarray  # (K, 2)
     box_size_px: np.ndarray  # (K,) mean of box width and height
     box_wh_px: np.ndarray | None = None  # (K, 2) box width and height (None: box_size_px for both)
+    fruit_px: np.ndarray | None = None  # (K,) fruit-coloured pixels in each box (None: pixels not read)
 
 
 @dataclass
@@ -375,18 +376,40 @@ def triangulate_known_poses(
             add(c)
     lm = _collect(rec, point_key, cfg, metric=True, stats=stats, prior_pids=prior_pids)
     lm.merged_keys = [point_keys.get(pid, [k]) for pid, k in zip(lm.point_ids, lm.keys)]
-    lm.seen_share = [_seen_shares(rec, pid, box_angles, cfg.fruit_radius_m) for pid in lm.point_ids]
+    fruit_sr = _fruit_solid_angles(frames, rec)
+    lm.seen_share = [_seen_shares(rec, pid, box_angles, fruit_sr, cfg.fruit_radius_m) for pid in lm.point_ids]
     return lm
 
 
-def _seen_shares(rec, pid: int, box_angles: dict, radius_m: float) -> np.ndarray:
-    """Box area of each observation of point `pid` over the box of a whole fruit of `radius_m` there."""
+def _fruit_solid_angles(frames: list[FrameObservations], rec) -> dict[tuple[int, int], float]:
+    """Per observation with a pixel count, its fruit pixels as a solid angle (sr): pixels / (fx fy)."""
+    out = {}
+    for image_id, f in enumerate(frames, start=1):
+        if f.fruit_px is not None:
+            fx, fy = rec.camera(rec.image(image_id).camera_id).calibration_matrix()[[0, 1], [0, 1]]
+            for j, n in enumerate(f.fruit_px):
+                out[(image_id, j)] = float(n) / (fx * fy)
+    return out
+
+
+def _seen_shares(rec, pid: int, box_angles: dict, fruit_sr: dict, radius_m: float) -> np.ndarray:
+    """How much of the fruit each observation of point `pid` showed: its box area over the box of a
+    whole fruit of `radius_m` at the point's depth, and at most its fruit pixels over the fruit's disc.
+
+    A box tells the extent of what showed, the pixels how much of it is fruit: a box on sunlit soil,
+    or on a fruit behind a lattice of leaves, has few. Where both are sure (rendered row-1 flight, every
+    box scoring >= 0.3) the two agree: medians within 0.05 in every tenth of the truth's visible share.
+    """
     p = rec.point3D(pid)
     out = []
     for el in p.track.elements:
         z = (rec.image(el.image_id).cam_from_world() * p.xyz)[2]
-        w, h = box_angles[(el.image_id, el.point2D_idx)]
-        out.append(w * h / (2.0 * radius_m / z) ** 2)
+        key = (el.image_id, el.point2D_idx)
+        w, h = box_angles[key]
+        share = w * h / (2.0 * radius_m / z) ** 2
+        if key in fruit_sr:
+            share = min(share, fruit_sr[key] / (np.pi * (radius_m / z) ** 2))
+        out.append(share)
     return np.array(out)
 
 
