@@ -2,7 +2,7 @@
 
 Id switches in the tracker, a fruit seen by two cameras, or a track broken by occlusion all leave
 several landmarks of one fruit, a few centimetres apart; two different fruit are at least two radii
-apart (centre to centre). So eps sits between: `eps_radii` fruit radii (default 1.2).
+apart (centre to centre). So eps sits between: `eps_radii` fruit radii.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ class Clusters:
 
 
 def cluster_landmarks(
-    xyz: np.ndarray, weights: np.ndarray | None = None, fruit_radius_m: float = 0.04, eps_radii: float = 1.2
+    xyz: np.ndarray, weights: np.ndarray | None = None, fruit_radius_m: float = 0.04, eps_radii: float = 1.5
 ) -> Clusters:
     """One cluster per fruit; every landmark belongs to one (min_samples 1: a lone landmark is a fruit)."""
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)

@@ -40,7 +40,9 @@ class CountError(RuntimeError):
 @dataclass(frozen=True)
 class CountConfig:
     fruit_radius_m: float = 0.04  # typical fruit radius: sets the DBSCAN neighbourhood and the scoring gate
-    eps_radii: float = 1.2
+    # DBSCAN neighbourhood in fruit radii: landmarks of one fruit lie up to about a radius apart (box
+    # centres on its visible part stray from its centre), two fruit at least two radii (touching)
+    eps_radii: float = 1.5
     class_ids: tuple[int, ...] | None = None  # detector classes that are fruit (None: all)
     # Buffered IoU: fruit boxes are a few pixels and move about their size per frame. The high/low split
     # sits lower than ByteTrack's 0.5 (tuned for pedestrians), and IoU is not weighted by the score:

@@ -28,7 +28,7 @@ class TriangulationConfig:
     min_observations: int = 3  # frames a track needs before it becomes a landmark
     ransac_max_error_deg: float = 2.0  # angular inlier threshold of the multi-view triangulation
     min_tri_angle_deg: float = 1.0  # rays must meet at this angle, else the depth is unknown
-    max_reproj_error_px: float = 4.0  # after bundle adjustment
+    max_reproj_error_px: float = 4.0  # after bundle adjustment (with poses: or the fit tolerance below)
     bundle_adjust: bool = True
     refine_poses: bool = False  # False: poses held at the odometry
     max_range_m: float = 20.0  # landmarks further than this from every camera that saw them are dropped
@@ -110,6 +110,16 @@ def rigid3d(m: np.ndarray):
 
     m = np.asarray(m, dtype=np.float64)
     return pycolmap.Rigid3d(pycolmap.Rotation3d(m[:3, :3]), m[:3, 3].copy())
+
+
+def _tolerance_px_at_1m(rec, cfg: TriangulationConfig) -> dict[int, float]:
+    """Per camera, `merge_radius_share` of the fruit's radius in pixels at 1 m (divide by the depth):
+    the centre of a box on any visible part of a fruit lies within its outline, so how far box centres
+    may stray from a fruit's projection scales with the whole fruit's size in the image."""
+    return {
+        cid: cfg.merge_radius_share * cfg.fruit_radius_m * float(np.sqrt(np.prod(K[[0, 1], [0, 1]])))
+        for cid, K in ((cid, cam.calibration_matrix()) for cid, cam in rec.cameras.items())
+    }
 
 
 def _tri_angle_deg(centres: np.ndarray, xyz: np.ndarray) -> float:
@@ -258,13 +268,7 @@ def triangulate_known_poses(
         inl = np.asarray(res["inliers"], dtype=bool)
         return np.asarray(res["xyz"], dtype=np.float64), [o for o, ok in zip(obs, inl) if ok]
 
-    # a fit's tolerance at 1 m depth, per camera: `merge_radius_share` of the fruit's radius in pixels
-    focal_px = {
-        cid: np.sqrt(np.prod(cam.calibration_matrix()[[0, 1], [0, 1]])) for cid, cam in rec.cameras.items()
-    }
-    radius_px_at_1m = {
-        cid: cfg.merge_radius_share * cfg.fruit_radius_m * float(f) for cid, f in focal_px.items()
-    }
+    radius_px_at_1m = _tolerance_px_at_1m(rec, cfg)
 
     def fits(xyz: np.ndarray, obs: list[tuple[int, int]], must: frozenset = frozenset()) -> bool:
         """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
@@ -489,6 +493,7 @@ def _collect(
     prior_pids: set[int] = frozenset(),
 ):
     rec.update_point_3d_errors()
+    tol_1m = _tolerance_px_at_1m(rec, cfg)
     xyz, keys, n_obs, err, ang, pids = [], [], [], [], [], []
     for pid in sorted(rec.point3D_ids()):
         p = rec.point3D(pid)
@@ -500,7 +505,11 @@ def _collect(
         angle = _tri_angle_deg(centres, p.xyz)
         near = np.min(np.linalg.norm(centres - p.xyz, axis=1)) <= cfg.max_range_m if metric else True
         narrow = angle < cfg.min_tri_angle_deg and pid not in prior_pids  # the prior placed it, not parallax
-        if not depth_ok or not near or p.error > cfg.max_reproj_error_px or narrow:
+        max_error = cfg.max_reproj_error_px
+        if metric and depth_ok:  # a near fruit's boxes stray further from its centre (partly hidden)
+            depth = np.mean([(im.cam_from_world() * p.xyz)[2] for im in images])
+            max_error = max(max_error, np.mean([tol_1m[im.camera_id] for im in images]) / depth)
+        if not depth_ok or not near or p.error > max_error or narrow:
             rec.delete_point3D(pid)
             continue
         xyz.append(p.xyz.copy())
