@@ -409,7 +409,7 @@ async def land_and_stop(dg: DaemonGraph, clock, reason: str, link_wait_s: float 
             return "not_flying"
         if manager.done:  # the flight ended by itself (mission complete): landed and disarmed already
             return "landed"
-        on_ground = manager.fm.phase in ("preflight", "landed") and not (manager.fc and manager.fc.armed)
+        on_ground = manager.on_ground  # the manager's own choice: disarm on the ground, else land
         manager.request_land(reason)
         begun = clock.now_ns()
         limit = s_to_ns(d.disarm_timeout_s if on_ground else d.land_timeout_s)

@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from runtime import derive_rng
-from sim.orchard import PART_BRANCH, PART_FRUIT, PART_LEAF, PART_TRUNK, Orchard, TreeInfo
-from sim.orchard_gen import TreeWithFruit, ground_plane, unit_sphere
+from sim.orchard import PART_BRANCH, PART_FRUIT, PART_LEAF, PART_TRUNK, Orchard
+from sim.orchard_gen import TreeWithFruit, lay_out, unit_sphere
 from sim.species import ORANGE, FruitRule, place_fruit
 
 CACHE_VERSION = 1
@@ -364,60 +364,24 @@ def build_helios_orchard(
             f"build_helios_orchard: unknown species {bad or names}; expected one of "
             f"{', '.join(HELIOS_MODELS)}"
         )
-    rows, trees_per_row = int(rows), int(trees_per_row)
-    total = rows * trees_per_row
-    parts: list[Orchard] = []
     solid: list[float] = []
-    next_fruit = 0
-    for r in range(rows):
-        for i in range(trees_per_row):
-            tid = r * trees_per_row + i
-            sp = names[tid % len(names)]
-            layout = derive_rng(seed, f"orchard/tree/{tid}")
-            jit = layout.uniform(-jitter_m, jitter_m, 2) if jitter_m > 0 else np.zeros(2)
-            tree_seed = int(derive_rng(seed, f"helios/tree/{tid}").integers(0, 2**31 - 1))
-            th = trunk_height_m if HELIOS_MODELS[sp].trunk_param else None
-            t, sf = build_helios_tree(sp, tree_seed, age_days, th, use_cache)
-            solid.append(sf)
-            if fruit_radius_m is not None:
-                _scale_fruit(t, fruit_radius_m)
-            xy = np.array([i * tree_spacing_m, r * row_spacing_m]) + jit
-            off = np.array([xy[0], xy[1], 0.0])
-            k = len(t.fruit_radius)
-            ids = np.arange(next_fruit, next_fruit + k, dtype=np.int32)
-            next_fruit += k
-            ff = np.where(t.face_fruit_local >= 0, t.face_fruit_local + next_fruit - k, -1).astype(np.int32)
-            parts.append(
-                Orchard(
-                    vertices=t.vertices + off,
-                    faces=t.faces,
-                    face_part=t.face_part,
-                    face_tree=np.full(len(t.faces), tid, np.int32),
-                    face_fruit=ff,
-                    fruit_id=ids,
-                    fruit_tree=np.full(k, tid, np.int32),
-                    fruit_center=t.fruit_center + off,
-                    fruit_radius=t.fruit_radius,
-                    trees=[TreeInfo(tid, r, i, (float(xy[0]), float(xy[1])), sp)],
-                )
-            )
-            if progress is not None:
-                progress(tid + 1, total)
-    lo = np.min([p.vertices.min(0) for p in parts], axis=0)
-    hi = np.max([p.vertices.max(0) for p in parts], axis=0)
-    g = ground_margin_m
-    ground = ground_plane(lo[0] - g, hi[0] + g, lo[1] - g, hi[1] + g)
-    meta = {
-        "generator": "helios",
-        "seed": int(seed),
-        "rows": rows,
-        "trees_per_row": trees_per_row,
-        "tree_spacing_m": float(tree_spacing_m),
-        "row_spacing_m": float(row_spacing_m),
-        "jitter_m": float(jitter_m),
-        "species": names,
-        "helios_models": [HELIOS_MODELS[n].label for n in names],
-        "age_days": [age_days if age_days is not None else HELIOS_MODELS[n].age_days for n in names],
-        "leaf_solid_fraction": float(np.mean(solid)),
-    }
-    return Orchard.concatenate([ground, *parts], meta=meta)
+
+    def grow(tid: int, rng: np.random.Generator) -> tuple[TreeWithFruit, str]:
+        sp = names[tid % len(names)]
+        tree_seed = int(derive_rng(seed, f"helios/tree/{tid}").integers(0, 2**31 - 1))
+        th = trunk_height_m if HELIOS_MODELS[sp].trunk_param else None
+        t, sf = build_helios_tree(sp, tree_seed, age_days, th, use_cache)
+        solid.append(sf)
+        if fruit_radius_m is not None:
+            _scale_fruit(t, fruit_radius_m)
+        return t, sp
+
+    grid = (rows, trees_per_row, tree_spacing_m, row_spacing_m, seed, jitter_m, ground_margin_m)
+    orchard = lay_out(grow, "helios", *grid, progress=progress)
+    orchard.meta.update(  # the leaf fraction is known once every tree has grown
+        species=names,
+        helios_models=[HELIOS_MODELS[n].label for n in names],
+        age_days=[age_days if age_days is not None else HELIOS_MODELS[n].age_days for n in names],
+        leaf_solid_fraction=float(np.mean(solid)),
+    )
+    return orchard

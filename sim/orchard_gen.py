@@ -166,6 +166,37 @@ def build_orchard(
                 f"build_orchard: trunk_height_m {sp.trunk_height_m} must be below the tree height "
                 f"{sp.height_m} m ({sp.name})"
             )
+
+    def grow(tid: int, rng: np.random.Generator) -> tuple[TreeWithFruit, str]:
+        sp = presets[tid % len(presets)]
+        return build_tree_with_fruit(sp, rng, sphere_subdivisions), sp.name
+
+    extra = {
+        "species": [p.name for p in presets],
+        "height_m": [p.height_m for p in presets],
+        "trunk_height_m": [p.trunk_height_m for p in presets],
+        "fruit_radius_m": [p.fruit.radius_m for p in presets],
+    }
+    grid = (rows, trees_per_row, tree_spacing_m, row_spacing_m, seed, jitter_m, ground_margin_m)
+    return lay_out(grow, "weberpenn", *grid, meta=extra, progress=progress)
+
+
+def lay_out(
+    grow: Callable[[int, np.random.Generator], tuple[TreeWithFruit, str]],
+    generator: str,
+    rows: int,
+    trees_per_row: int,
+    tree_spacing_m: float,
+    row_spacing_m: float,
+    seed: int,
+    jitter_m: float,
+    ground_margin_m: float,
+    meta: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Orchard:
+    """The orchard's grid (module docstring) on a ground plane, each tree from `grow(tree_id, rng)`
+    -> (tree, species name), where rng is the tree's own generator after its jitter was drawn.
+    `meta` adds the generator's own keys to the layout's."""
     rows, trees_per_row = int(rows), int(trees_per_row)
     total = rows * trees_per_row
     parts: list[Orchard] = []
@@ -173,11 +204,10 @@ def build_orchard(
     for r in range(rows):
         for i in range(trees_per_row):
             tid = r * trees_per_row + i
-            sp = presets[tid % len(presets)]
             rng = derive_rng(seed, f"orchard/tree/{tid}")
             jit = rng.uniform(-jitter_m, jitter_m, 2) if jitter_m > 0 else np.zeros(2)
             xy = np.array([i * tree_spacing_m, r * row_spacing_m]) + jit
-            t = build_tree_with_fruit(sp, rng, sphere_subdivisions)
+            t, species = grow(tid, rng)
             k = len(t.fruit_radius)
             ids = np.arange(next_fruit, next_fruit + k, dtype=np.int32)
             next_fruit += k
@@ -195,8 +225,8 @@ def build_orchard(
                     fruit_id=ids,
                     fruit_tree=np.full(k, tid, np.int32),
                     fruit_center=t.fruit_center + off,
-                    fruit_radius=t.fruit_radius.astype(float),
-                    trees=[TreeInfo(tid, r, i, (float(xy[0]), float(xy[1])), sp.name)],
+                    fruit_radius=np.asarray(t.fruit_radius, float),
+                    trees=[TreeInfo(tid, r, i, (float(xy[0]), float(xy[1])), species)],
                 )
             )
             if progress is not None:
@@ -205,20 +235,16 @@ def build_orchard(
     hi = np.max([p.vertices.max(0) for p in parts], axis=0)
     g = ground_margin_m
     ground = ground_plane(lo[0] - g, hi[0] + g, lo[1] - g, hi[1] + g)
-    meta = {
-        "generator": "weberpenn",
+    layout = {
+        "generator": generator,
         "seed": int(seed),
         "rows": rows,
         "trees_per_row": trees_per_row,
         "tree_spacing_m": float(tree_spacing_m),
         "row_spacing_m": float(row_spacing_m),
         "jitter_m": float(jitter_m),
-        "species": [p.name for p in presets],
-        "height_m": [p.height_m for p in presets],
-        "trunk_height_m": [p.trunk_height_m for p in presets],
-        "fruit_radius_m": [p.fruit.radius_m for p in presets],
     }
-    return Orchard.concatenate([ground, *parts], meta=meta)
+    return Orchard.concatenate([ground, *parts], meta={**layout, **(meta or {})})
 
 
 def build_small_tree(seed: int = 0, species: str = "walnut", fruit_count: int | None = 30) -> Orchard:

@@ -61,6 +61,11 @@ class FlightManagerActor(Actor):
         if self._pending_land is None:
             self._pending_land = reason
 
+    @property
+    def on_ground(self) -> bool:
+        """Disarmed before takeoff or after landing: a stop request then disarms rather than lands."""
+        return self.fm.phase in ("preflight", "landed") and not (self.fc is not None and self.fc.armed)
+
     async def _say(self, kind: str, text: str, level: str = "info") -> None:
         await self.events.send(Event(self.clock.now_ns(), self.name, kind, text, level))
 
@@ -109,7 +114,7 @@ class FlightManagerActor(Actor):
             return
         if self._pending_land and phase not in ("landing", "landed"):
             reason, self._pending_land = self._pending_land, None
-            if phase == "preflight" and not (self.fc is not None and self.fc.armed):
+            if self.on_ground:
                 await self._ask("disarm")
                 await self._enter("landing", f"stop on the ground ({reason}): disarm")
             else:  # arming, airborne or failsafe: PX4's land mode brings it down and disarms it
