@@ -14,7 +14,7 @@ import os
 import numpy as np
 import pycolmap
 import pytest
-from test_count_scenes import fly, side_passes, small_orange_tree
+from test_count_scenes import fly, row_of_five_flight, side_passes, small_orange_tree
 
 from actors.messages import Detections, Event, FruitCount, Odometry, RgbFrame
 from actors.reconstruction.actor import ReconstructionActor
@@ -24,7 +24,6 @@ from actors.reconstruction.score import score, visible_truth
 from actors.reconstruction.triangulate import TriangulationConfig
 from canopy.cli import main
 from runtime import Actor, Graph, Input, Output, Policy, SimClock
-from sim.orchard_gen import build_orchard
 from sim.species import ORANGE
 
 STEP_M = 0.033  # 1 m/s at 30 frames per second
@@ -158,13 +157,7 @@ def test_row_of_five_trees(seed):
     detector (seeds 0, 1, 2): -3.6%, -2.7%, -3.7%; precision 0.85, 0.92, 0.88; recall 0.82, 0.89, 0.85.
     Fruit seen in a few frames at a narrow angle get their depth from the box size (a prior), which puts
     them on the right tree and in the count but often outside the 2-radius match gate, hence 0.8."""
-    orch = build_orchard(
-        1, 5, tree_spacing_m=2.6, species="orange", seed=seed, jitter_m=0.2, height_m=2.5, trunk_height_m=0.6,
-        fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
-    )  # fmt: skip
-    xs = [t.trunk_xy[0] for t in orch.trees]
-    pts, yaw = side_passes((min(xs) - 1.0, max(xs) + 1.0), 0.0, 1.8, 1.4, STEP_M)
-    sim = fly(orch, pts[: len(pts) // 2], yaw[: len(yaw) // 2], width=256, height=192, seed=seed)
+    sim = row_of_five_flight(seed, 256, 192, STEP_M)
     result = count_flight(sim.flight, ORANGE_COUNT)
     s = _score(sim, result)
     print(f"seed {seed}: count {result.count}, {s}")

@@ -1,37 +1,54 @@
-"""Issue 6 (a) with the shipped detector in place of the renderer's ideal boxes: exactly 12.
+"""Issue 6 with the shipped detector in place of the renderer's ideal boxes.
 
-The same small orange tree and passes as tests/test_count_acceptance.py, rendered at 640 x 480 (the size
-the model learnt rendered fruit at) and detected at twice that size, as `canopy count` does: the whole
-chain, pixels to count. Before views were judged by their fruit pixels too, 13 (a patch of sunlit soil
+The scenes of tests/test_count_acceptance.py, rendered at 640 x 480 (the size the model learnt rendered
+fruit at) and detected at twice that size, as `canopy count` does: the whole chain, pixels to count.
+(a), in CI: exactly 12. Before views were judged by their fruit pixels too, 13 (a patch of sunlit soil
 the detector scored 0.51 in 3 frames); before nested boxes were dropped, fragments joined at a share of
-the fruit's radius and the seen rule, 19.
+the fruit's radius and the seen rule, 19. (b) renders 3 rows of 400 frames: with
+CANOPY_FULL_ACCEPTANCE=1 only.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 
 import pytest
 from test_count_acceptance import ORANGE_COUNT, STEP_M
-from test_count_scenes import fly, side_passes, small_orange_tree
+from test_count_scenes import fly, row_of_five_flight, side_passes, small_orange_tree
 
 from actors.reconstruction.count import count_flight
 from actors.reconstruction.score import score, visible_truth
 from canopy.commands.detect import FLIGHT_UPSCALE, flight_detector
 
 
-@pytest.mark.slow
-def test_small_tree_with_the_shipped_detector():
-    orch = small_orange_tree(12)
-    pts, yaw = side_passes((-1.1, 1.1), 0.0, 1.8, 1.4, STEP_M)
-    sim = fly(orch, pts, yaw, width=640, height=480, render_images=True)
+def _count_from_pixels(sim):
     detector = flight_detector(None, None, 640, FLIGHT_UPSCALE)
     flight = replace(sim.flight, detections=None)  # counting must run the detector on the pixels
     result = count_flight(flight, ORANGE_COUNT, detect=detector.detect)
     gt = visible_truth([ft.fruit_ids for ft in sim.frame_truth], 3)
     s = score(result.fruit_xyz, result.fruit_tree, sim.table, gt)
     print(f"count {result.count}, {s}, timings {result.timings_s}")
+    return result, s
+
+
+@pytest.mark.slow
+def test_small_tree_with_the_shipped_detector():
+    orch = small_orange_tree(12)
+    pts, yaw = side_passes((-1.1, 1.1), 0.0, 1.8, 1.4, STEP_M)
+    result, s = _count_from_pixels(fly(orch, pts, yaw, width=640, height=480, render_images=True))
     assert s["ground_truth"] == 12
     assert result.count == 12 and s["recall"] == 1.0 and s["precision"] == 1.0
     assert result.stats["fruit_colour"]
     assert s["tree_accuracy"] == 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("CANOPY_FULL_ACCEPTANCE"), reason="renders 3 rows of 400 frames")
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_row_of_five_trees_with_the_shipped_detector(seed):
+    """Issue 6 (b) from pixels. Measured (seeds 0, 1, 2): -3.8%, 0.0%, 0.0%; precision 0.88, 0.86, 0.85;
+    recall 0.85, 0.86, 0.85."""
+    result, s = _count_from_pixels(row_of_five_flight(seed, 640, 480, STEP_M, render_images=True))
+    assert abs(s["error_pct"]) <= 5.0 and s["precision"] >= 0.8 and s["recall"] >= 0.8
+    assert s["tree_accuracy"] >= 0.9

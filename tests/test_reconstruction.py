@@ -151,8 +151,10 @@ def test_two_boxes_on_one_fruit_join_and_touching_fruit_stay_apart():
 
 
 def test_a_fruit_counts_once_views_show_enough_of_it():
-    """Seen share: box area over the whole fruit's box at the landmark's depth. A fruit only ever seen
-    through a gap (boxes 0.4 x 0.4 of its outline: 16%) is a landmark but shows in no view."""
+    """Seen share: box area over the whole fruit's box at the landmark. A fruit only ever seen through a
+    gap (boxes 0.4 x 0.4 of its outline: 16%) is a landmark but shows in no view. (The scene's boxes
+    are 2 f r / z, which off the axis is cos(theta) of the fruit's true image: views here are within
+    22 degrees of the axis, so shares read up to 7.4% low.)"""
     r = 0.04
     pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
 
@@ -165,8 +167,8 @@ def test_a_fruit_counts_once_views_show_enough_of_it():
     )
     assert len(lm) == 2
     share = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
-    np.testing.assert_allclose(share[0], 1.0, atol=0.05)
-    np.testing.assert_allclose(share[1], 0.16, atol=0.01)
+    assert share[0].min() >= 0.95 and share[0].max() <= 1.01
+    assert share[1].min() >= 0.16 * 0.92 and share[1].max() <= 0.16 * 1.01
     clusters = cluster_landmarks(lm.xyz, lm.n_obs, r)
     seen = seen_views(clusters, lm.seen_share, 0.32)
     counted = clusters.subset(seen >= 3)
@@ -188,6 +190,36 @@ def test_a_view_shows_no_more_of_a_fruit_than_its_fruit_pixels():
     share = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
     np.testing.assert_allclose(share[0], 1.0, atol=0.05)
     np.testing.assert_allclose(share[1], 0.1, atol=0.01)
+
+
+def _sphere_image(c_cam: np.ndarray, r: float) -> tuple[float, float, int]:
+    """Brute force: width and height of the pixels whose rays meet the sphere, and how many they are."""
+    u0, v0 = INTR.fx * c_cam[0] / c_cam[2] + INTR.cx, INTR.fy * c_cam[1] / c_cam[2] + INTR.cy
+    m = 4 * INTR.fx * r / c_cam[2]
+    uu, vv = np.meshgrid(np.arange(u0 - m, u0 + m), np.arange(v0 - m, v0 + m))
+    rays = np.stack([(uu - INTR.cx) / INTR.fx, (vv - INTR.cy) / INTR.fy, np.ones_like(uu)], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    hit = np.linalg.norm(np.cross(rays, c_cam), axis=-1) <= r  # ray passes within r of the centre
+    return float(np.ptp(uu[hit]) + 1), float(np.ptp(vv[hit]) + 1), int(hit.sum())
+
+
+def test_a_whole_fruit_shows_all_of_itself_anywhere_in_the_image():
+    """Fruit 1.2 m away passing from the image centre to its corners, where they image over 1.3 times
+    larger than pi (f r / z)^2, boxed and counted pixel by pixel: every view shows about all of it."""
+    r = 0.04
+    pts = np.array([[x, 1.2, 1.2 + dz] for x in (-0.6, 0.0, 0.6) for dz in (-0.7, 0.0, 0.7)])
+    frames, stretch = [], []
+    for f in scene(pts, n_frames=24, radius_m=r, noise_px=0.0):
+        wc = np.linalg.inv(f.cam_from_world)
+        cams = [(pts[key[1]] - wc[:3, 3]) @ wc[:3, :3] for key in f.keys]
+        img = np.array([_sphere_image(c, r) for c in cams])
+        frames.append(replace(f, box_wh_px=img[:, :2], box_size_px=img[:, :2].mean(1), fruit_px=img[:, 2]))
+        stretch += [np.linalg.norm(c) / c[2] for c in cams]  # 1 / cos(theta)
+    assert max(stretch) > 1.3
+    lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
+    assert len(lm) == len(pts)
+    shares = np.concatenate(lm.seen_share)
+    assert shares.min() >= 0.95 and shares.max() <= 1.05, (shares.min(), shares.max())
 
 
 def test_short_or_unseen_tracks_are_not_landmarks():

@@ -398,21 +398,25 @@ def _fruit_solid_angles(frames: list[FrameObservations], rec) -> dict[tuple[int,
 
 def _seen_shares(rec, pid: int, box_angles: dict, fruit_sr: dict, radius_m: float) -> np.ndarray:
     """How much of the fruit each observation of point `pid` showed: its box area over the box of a
-    whole fruit of `radius_m` at the point's depth, and at most its fruit pixels over the fruit's disc.
+    whole fruit of `radius_m` at the point, and at most its fruit pixels over the fruit's whole image.
 
     A box tells the extent of what showed, the pixels how much of it is fruit: a box on sunlit soil,
     or on a fruit behind a lattice of leaves, has few. Where both are sure (rendered row-1 flight, every
     box scoring >= 0.3) the two agree: medians within 0.05 in every tenth of the truth's visible share.
+    A fruit off the optical axis images larger than pi (f r / z)^2: by 1 / cos(theta), its solid angle
+    pi r^2 / d^2 spread over 1 / cos^3(theta) of image plane per steradian, with d = z / cos(theta).
     """
     p = rec.point3D(pid)
     out = []
     for el in p.track.elements:
-        z = (rec.image(el.image_id).cam_from_world() * p.xyz)[2]
+        pc = rec.image(el.image_id).cam_from_world() * p.xyz
+        z = pc[2]
+        whole = (radius_m / z) ** 2 * np.linalg.norm(pc) / z  # (r / z)^2 / cos(theta), in rad^2
         key = (el.image_id, el.point2D_idx)
         w, h = box_angles[key]
-        share = w * h / (2.0 * radius_m / z) ** 2
+        share = w * h / (4.0 * whole)
         if key in fruit_sr:
-            share = min(share, fruit_sr[key] / (np.pi * (radius_m / z) ** 2))
+            share = min(share, fruit_sr[key] / (np.pi * whole))
         out.append(share)
     return np.array(out)
 
