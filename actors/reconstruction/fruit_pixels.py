@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from actors.messages import Detections, Tracks
+from actors.reconstruction.flight import FrameRef
 
 _BINS = (30, 16, 16)  # hue, saturation, value
 _TOPS = (180, 256, 256)  # OpenCV's 8-bit hue runs to 180
@@ -96,7 +97,7 @@ class FruitColour:
 
 
 def flight_fruit_pixels(
-    frames: list,
+    frames: list[FrameRef],
     detections: dict[tuple[str, int], Detections],
     tracks: dict[tuple[str, int], Tracks],
     sample_frames: int = 40,
