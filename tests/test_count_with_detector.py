@@ -5,7 +5,7 @@ fruit at) and detected at twice that size, as `canopy count` does: the whole cha
 (a), in CI: exactly 12. Before views were judged by their fruit pixels too, 13 (a patch of sunlit soil
 the detector scored 0.51 in 3 frames); before nested boxes were dropped, fragments joined at a share of
 the fruit's radius and the seen rule, 19. (b) renders 3 rows of 400 frames: with
-CANOPY_FULL_ACCEPTANCE=1 only.
+CANOPY_FULL_ACCEPTANCE=1 only, on the seeds in CANOPY_ROW_SEEDS (default 0,1,2).
 """
 
 from __future__ import annotations
@@ -45,10 +45,10 @@ def test_small_tree_with_the_shipped_detector():
 
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("CANOPY_FULL_ACCEPTANCE"), reason="renders 3 rows of 400 frames")
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [int(s) for s in os.environ.get("CANOPY_ROW_SEEDS", "0,1,2").split(",")])
 def test_row_of_five_trees_with_the_shipped_detector(seed):
     """Issue 6 (b) from pixels. Measured (seeds 0, 1, 2): -3.8%, 0.0%, 0.0%; precision 0.88, 0.86, 0.85;
-    recall 0.85, 0.86, 0.85."""
+    recall 0.85, 0.86, 0.85. Held out (seeds 3, 4, 5): +12.1%, +4.8%, +12.0% (issue 6 stays open)."""
     result, s = _count_from_pixels(row_of_five_flight(seed, 640, 480, STEP_M, render_images=True))
     assert abs(s["error_pct"]) <= 5.0 and s["precision"] >= 0.8 and s["recall"] >= 0.8
     assert s["tree_accuracy"] >= 0.9
