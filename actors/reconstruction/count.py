@@ -57,7 +57,8 @@ class CountConfig:
     nested_share: float | None = 0.6  # boxes this much inside a better one are the same fruit (None: off)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     # A fruit counts once views show enough of it: `min_seen_views` boxes whose area is at least
-    # `min_seen_share` of the whole fruit's box at its depth. The simulator's truth counts a fruit seen
+    # `min_seen_share` of the whole fruit's box there (larger off the optical axis, as the fruit's image
+    # is: triangulate._seen_shares). The simulator's truth counts a fruit seen
     # when 25% of its disc shows in 3 frames; a disc fills pi/4 of its box, so 0.25 * 4 / pi = 0.32. The
     # detector also finds fruit through gaps in the leaves (a tenth showing) that this leaves out.
     min_seen_views: int = 3
