@@ -20,7 +20,7 @@ from actors.reconstruction.flight import FrameRef
 
 _BINS = (30, 16, 16)  # hue, saturation, value
 _TOPS = (180, 256, 256)  # OpenCV's 8-bit hue runs to 180
-_RANGES = [0, 180, 0, 256, 0, 256]  # cv2.calcHist's bin edges
+_RANGES = [v for top in _TOPS for v in (0, top)]  # cv2.calcHist's bin edges
 
 
 def _hsv(rgb: np.ndarray) -> np.ndarray:
@@ -108,15 +108,19 @@ def flight_fruit_pixels(
     None when no detection is confident enough to learn fruit colour from.
     """
     step = max(1, len(frames) // sample_frames)
-    sample = [f for f in frames[::step] if (f.camera, f.stamp_ns) in detections]
+    sample = {
+        (f.camera, f.stamp_ns): f.image() for f in frames[::step] if (f.camera, f.stamp_ns) in detections
+    }
     try:
-        dets = [detections[(f.camera, f.stamp_ns)] for f in sample]
-        colour = FruitColour.fit((f.image(), d.boxes_xyxy, d.scores) for f, d in zip(sample, dets))
+        colour = FruitColour.fit(
+            (rgb, detections[k].boxes_xyxy, detections[k].scores) for k, rgb in sample.items()
+        )
     except ValueError:
         return None
     out = {}
     for f in frames:
-        t = tracks.get((f.camera, f.stamp_ns))
+        k = (f.camera, f.stamp_ns)
+        t = tracks.get(k)
         if t is not None and len(t.track_ids):
-            out[(f.camera, f.stamp_ns)] = colour.fruit_pixels(f.image(), t.boxes_xyxy)
+            out[k] = colour.fruit_pixels(sample[k] if k in sample else f.image(), t.boxes_xyxy)
     return out

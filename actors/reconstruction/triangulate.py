@@ -130,9 +130,10 @@ def _tri_angle_deg(centres: np.ndarray, xyz: np.ndarray) -> float:
     return float(np.degrees(np.arccos(cos.min()))) if len(rays) > 1 else 0.0
 
 
-def _box_angles(frames: list[FrameObservations], rec) -> dict[tuple[int, int], tuple[float, float]]:
-    """Per observation, the box's width and height as angles (rad): width / fx, height / fy."""
-    out = {}
+def _observation_angles(frames: list[FrameObservations], rec) -> tuple[dict, dict]:
+    """Per observation, the box's width and height as angles (rad): width / fx, height / fy; and,
+    where the frame counted them, its fruit pixels as a solid angle (sr): pixels / (fx fy)."""
+    boxes, fruit = {}, {}
     for image_id, f in enumerate(frames, start=1):
         fx, fy = rec.camera(rec.image(image_id).camera_id).calibration_matrix()[[0, 1], [0, 1]]
         wh = (
@@ -141,8 +142,11 @@ def _box_angles(frames: list[FrameObservations], rec) -> dict[tuple[int, int], t
             else np.asarray(f.box_wh_px, np.float64).reshape(-1, 2)
         )
         for j, (w, h) in enumerate(wh):
-            out[(image_id, j)] = (float(w / fx), float(h / fy))
-    return out
+            boxes[(image_id, j)] = (float(w / fx), float(h / fy))
+        if f.fruit_px is not None:
+            for j, n in enumerate(f.fruit_px):
+                fruit[(image_id, j)] = float(n) / (fx * fy)
+    return boxes, fruit
 
 
 class _DepthPrior:
@@ -290,7 +294,7 @@ def triangulate_known_poses(
             good.append(ok)
         return sum(good) >= cfg.merge_fit_share * len(obs)
 
-    box_angles = _box_angles(frames, rec)
+    box_angles, fruit_sr = _observation_angles(frames, rec)
     angular = {o: max(wh) for o, wh in box_angles.items()}  # the larger side
     prior = _DepthPrior(rec, angular, cfg)
     strong_deg = cfg.prior_below_deg if cfg.depth_prior else 0.0
@@ -378,22 +382,10 @@ def triangulate_known_poses(
     for c in cands:  # after bundle adjustment, which knows no depth prior and would undo it
         if c["prior"]:
             add(c)
-    lm = _collect(rec, point_key, cfg, metric=True, stats=stats, prior_pids=prior_pids)
+    lm = _collect(rec, point_key, cfg, stats=stats, prior_pids=prior_pids, tol_1m=radius_px_at_1m)
     lm.merged_keys = [point_keys.get(pid, [k]) for pid, k in zip(lm.point_ids, lm.keys)]
-    fruit_sr = _fruit_solid_angles(frames, rec)
     lm.seen_share = [_seen_shares(rec, pid, box_angles, fruit_sr, cfg.fruit_radius_m) for pid in lm.point_ids]
     return lm
-
-
-def _fruit_solid_angles(frames: list[FrameObservations], rec) -> dict[tuple[int, int], float]:
-    """Per observation with a pixel count, its fruit pixels as a solid angle (sr): pixels / (fx fy)."""
-    out = {}
-    for image_id, f in enumerate(frames, start=1):
-        if f.fruit_px is not None:
-            fx, fy = rec.camera(rec.image(image_id).camera_id).calibration_matrix()[[0, 1], [0, 1]]
-            for j, n in enumerate(f.fruit_px):
-                out[(image_id, j)] = float(n) / (fx * fy)
-    return out
 
 
 def _seen_shares(rec, pid: int, box_angles: dict, fruit_sr: dict, radius_m: float) -> np.ndarray:
@@ -492,27 +484,28 @@ def _collect(
     rec,
     point_key: dict[int, tuple[str, int]],
     cfg: TriangulationConfig,
-    metric: bool,
     stats: dict,
     prior_pids: set[int] = frozenset(),
+    tol_1m: dict[int, float] | None = None,
 ):
+    """Landmarks from the reconstruction's points, dropping the doubtful ones. `tol_1m` (per camera,
+    from `_tolerance_px_at_1m`) is given when the scale is metric: then landmarks beyond `max_range_m`
+    go, and the reprojection limit grows to the fit tolerance at the point's depth."""
+    metric = tol_1m is not None
     rec.update_point_3d_errors()
-    tol_1m = _tolerance_px_at_1m(rec, cfg)
     xyz, keys, n_obs, err, ang, pids = [], [], [], [], [], []
     for pid in sorted(rec.point3D_ids()):
         p = rec.point3D(pid)
         images = [rec.image(el.image_id) for el in p.track.elements]
         centres = np.array([im.projection_center() for im in images])
-        depth_ok = all(
-            (im.cam_from_world() * p.xyz)[2] > 0 for im in images
-        )  # in front of every camera that saw it
+        depths = np.array([(im.cam_from_world() * p.xyz)[2] for im in images])
+        depth_ok = bool(np.all(depths > 0))  # in front of every camera that saw it
         angle = _tri_angle_deg(centres, p.xyz)
         near = np.min(np.linalg.norm(centres - p.xyz, axis=1)) <= cfg.max_range_m if metric else True
         narrow = angle < cfg.min_tri_angle_deg and pid not in prior_pids  # the prior placed it, not parallax
         max_error = cfg.max_reproj_error_px
         if metric and depth_ok:  # a near fruit's boxes stray further from its centre (partly hidden)
-            depth = np.mean([(im.cam_from_world() * p.xyz)[2] for im in images])
-            max_error = max(max_error, np.mean([tol_1m[im.camera_id] for im in images]) / depth)
+            max_error = max(max_error, np.mean([tol_1m[im.camera_id] for im in images]) / depths.mean())
         if not depth_ok or not near or p.error > max_error or narrow:
             rec.delete_point3D(pid)
             continue
@@ -602,5 +595,5 @@ def map_without_poses(
         el = rec.point3D(pid).track.elements[0]
         point_key[pid] = frames[el.image_id - 1].keys[el.point2D_idx]
     cfg_loose = TriangulationConfig(**{**cfg.__dict__, "min_tri_angle_deg": 0.0})
-    lm = _collect(rec, point_key, cfg_loose, metric=False, stats={"models": len(models)})
+    lm = _collect(rec, point_key, cfg_loose, stats={"models": len(models)})
     return lm
