@@ -73,6 +73,27 @@ def test_fruit_pixels_count_the_visible_part_of_a_fruit(learnt):
     assert got[2] <= 0.02 * soil.sum()
 
 
+def test_rim_and_lattice_pixels_count_by_their_share_of_fruit(learnt):
+    """A fruit behind leaf stalks 1.5 px wide every 3 px, drawn at 4x and averaged down as a camera
+    does: most of its pixels are part fruit, part leaf. Counted whole or not at all (by the colour
+    model's verdict) they read a third off its area; by their colour's share of fruit within 12%
+    (the brighter fruit pulls a blend's chromaticity its way, so the share reads a little high)."""
+    rng = np.random.default_rng(4)
+    s, r, c = 4, 9, (80, 80)
+    big = cv2.resize(_canopy(rng), None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
+    fruit = _fruit(big, rng, (c[0] * s, c[1] * s), r * s)
+    for x in range(c[0] - r, c[0] + r, 3):  # a leaf stalk 1.5 px wide every 3 px across the fruit
+        big[:, x * s : x * s + 6] = LEAF
+        fruit[:, x * s : x * s + 6] = 0
+    img = cv2.resize(big, None, fx=1 / s, fy=1 / s, interpolation=cv2.INTER_AREA)
+    truth = fruit.sum() / s**2
+    box = np.array([_box(c, r)], float)
+    x1, y1, x2, y2 = box[0].astype(int)
+    whole_pixels = np.count_nonzero(learnt.probability(img)[y1:y2, x1:x2] > 127)
+    assert abs(whole_pixels - truth) > 0.3 * truth
+    np.testing.assert_allclose(learnt.fruit_pixels(img, box)[0], truth, rtol=0.12)
+
+
 def test_boxes_are_clipped_to_the_image(learnt):
     rng = np.random.default_rng(2)
     img = _canopy(rng)

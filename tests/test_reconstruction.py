@@ -178,8 +178,9 @@ def test_a_fruit_counts_once_views_show_enough_of_it():
 
 def test_a_view_shows_no_more_of_a_fruit_than_its_fruit_pixels():
     """Whole-fruit boxes on both points; the second's boxes hold fruit pixels for a tenth of its disc
-    (a fruit behind a lattice of leaves, or soil the detector took for one): its share is that tenth,
-    while the first, whose boxes hold its whole disc in fruit pixels, keeps the box's share of 1."""
+    (a fruit behind a lattice of leaves, or soil the detector took for one): its fruit share is that
+    tenth and no view of it counts, while the first, whose boxes hold its whole disc in fruit pixels,
+    shows all of itself in both measures."""
     r = 0.04
     pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
     frames = []
@@ -187,9 +188,16 @@ def test_a_view_shows_no_more_of_a_fruit_than_its_fruit_pixels():
         disc = np.pi * (f.box_wh_px[:, 0] / 2) * (f.box_wh_px[:, 1] / 2)  # px of the whole fruit's disc
         frames.append(replace(f, fruit_px=np.where([k[1] == 1 for k in f.keys], 0.1, 1.0) * disc))
     lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
-    share = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
-    np.testing.assert_allclose(share[0], 1.0, atol=0.05)
-    np.testing.assert_allclose(share[1], 0.1, atol=0.01)
+    box = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
+    fruit = {k[1]: sh for k, sh in zip(lm.keys, lm.fruit_share)}
+    for k in (0, 1):  # the scene's boxes are 2 f r / z: up to 7.4% small off the axis (see above)
+        assert box[k].min() >= 0.92 and box[k].max() <= 1.01
+    np.testing.assert_allclose(fruit[0], 1.0, atol=0.05)
+    np.testing.assert_allclose(fruit[1], 0.1, atol=0.01)
+    clusters = cluster_landmarks(lm.xyz, lm.n_obs, r)
+    seen = seen_views(clusters, lm.seen_share, 0.32, lm.fruit_share, 0.3)
+    assert sorted(seen.tolist()) == [0, len(fruit[0])]
+    assert sorted(seen_views(clusters, lm.seen_share, 0.32).tolist()) == [len(fruit[1]), len(fruit[0])]
 
 
 def _sphere_image(c_cam: np.ndarray, r: float) -> tuple[float, float, int]:
@@ -205,7 +213,8 @@ def _sphere_image(c_cam: np.ndarray, r: float) -> tuple[float, float, int]:
 
 def test_a_whole_fruit_shows_all_of_itself_anywhere_in_the_image():
     """Fruit 1.2 m away passing from the image centre to its corners, where they image over 1.3 times
-    larger than pi (f r / z)^2, boxed and counted pixel by pixel: every view shows about all of it."""
+    larger than pi (f r / z)^2, boxed and counted pixel by pixel: every view shows about all of it (its
+    box a little more: the box of an ellipse tilted toward a corner is more than 4 / pi of its area)."""
     r = 0.04
     pts = np.array([[x, 1.2, 1.2 + dz] for x in (-0.6, 0.0, 0.6) for dz in (-0.7, 0.0, 0.7)])
     frames, stretch = [], []
@@ -218,8 +227,9 @@ def test_a_whole_fruit_shows_all_of_itself_anywhere_in_the_image():
     assert max(stretch) > 1.3
     lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
     assert len(lm) == len(pts)
-    shares = np.concatenate(lm.seen_share)
-    assert shares.min() >= 0.95 and shares.max() <= 1.05, (shares.min(), shares.max())
+    box, fruit = np.concatenate(lm.seen_share), np.concatenate(lm.fruit_share)
+    assert fruit.min() >= 0.95 and fruit.max() <= 1.05, (fruit.min(), fruit.max())
+    assert box.min() >= 0.95 and box.max() <= 1.10, (box.min(), box.max())
 
 
 def test_short_or_unseen_tracks_are_not_landmarks():

@@ -56,17 +56,21 @@ class CountConfig:
     )
     nested_share: float | None = 0.6  # boxes this much inside a better one are the same fruit (None: off)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
-    # A fruit counts once views show enough of it: `min_seen_views` boxes whose area is at least
+    # A fruit counts once views show enough of it: `min_seen_views` views whose box is at least
     # `min_seen_share` of the whole fruit's box there (larger off the optical axis, as the fruit's image
-    # is: triangulate._seen_shares). The simulator's truth counts a fruit seen
-    # when 25% of its disc shows in 3 frames; a disc fills pi/4 of its box, so 0.25 * 4 / pi = 0.32. The
-    # detector also finds fruit through gaps in the leaves (a tenth showing) that this leaves out.
+    # is: triangulate._seen_shares). The simulator's truth counts a fruit seen when 25% of its disc
+    # shows in 3 frames; a disc fills pi/4 of its box, so 0.25 * 4 / pi = 0.32. The detector also finds
+    # fruit through gaps in the leaves (a tenth showing) that this leaves out.
     min_seen_views: int = 3
     min_seen_share: float = 0.32
-    # ... and no view shows more of a fruit than its fruit-coloured pixels (a colour model learnt from
-    # the flight's confident boxes): a box on sunlit soil shows none (issue 6 (a) with the shipped
-    # detector: the one extra, 13 -> 12). Needs the images; without them the box alone decides.
+    # ... and whose fruit pixels (a colour model learnt from the flight's confident boxes, rim and
+    # lattice pixels counted by their share of fruit: fruit_pixels.py) are at least `min_seen_fruit_share`
+    # of the whole fruit's image: a box on sunlit soil shows none (issue 6 (a) with the shipped
+    # detector: the one extra, 13 -> 12). The truth's 0.25 times what this measure reads near it on
+    # rendered flights (1.1-1.2 times the truth for fruit 20-40% visible: the nominal radius, residual
+    # rim colour). Needs the images; without them the box alone decides.
     fruit_colour: bool = True
+    min_seen_fruit_share: float = 0.30
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
     pose_slack_ns: int = 50_000_000  # frames this far outside the odometry's span still get a pose
 
@@ -266,7 +270,9 @@ def count_flight(
     t3 = time.perf_counter()
     if landmarks.metric:
         clusters = cluster_landmarks(landmarks.xyz, landmarks.n_obs, cfg.fruit_radius_m, cfg.eps_radii)
-        seen = seen_views(clusters, landmarks.seen_share, cfg.min_seen_share)
+        seen = seen_views(
+            clusters, landmarks.seen_share, cfg.min_seen_share, landmarks.fruit_share, cfg.min_seen_fruit_share
+        )
         glimpsed = int(np.sum(seen < cfg.min_seen_views))  # reported: fruit seen, but never well enough
         clusters = clusters.subset(seen >= cfg.min_seen_views)
     else:  # unknown scale: no metric neighbourhood, so every landmark stands for one fruit

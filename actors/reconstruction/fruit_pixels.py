@@ -1,11 +1,17 @@
-"""Which pixels of a flight's images are fruit: histogram backprojection (Swain & Ballard, 1991).
+"""How much fruit a flight's boxes hold: histogram backprojection (Swain & Ballard, 1991) to find fruit
+colour, then linear unmixing of each pixel near it between fruit and its surroundings.
 
 A detector's box says where a fruit is, not how much of it shows: a fruit seen through a lattice of
 leaves gets a box as large as an unhidden one. Counting needs the share of the fruit that showed (the
-simulator's truth calls a fruit seen when a quarter of it does), so each box's fruit pixels are counted.
+simulator's truth calls a fruit seen when a quarter of it does), so each box's fruit area is measured.
 The colour model is learnt per flight, from the flight's own confident boxes against the pixels outside
 every box, so it follows the species, the light and the camera without a fixed colour threshold.
 OpenCV gives the colour space and the histograms; what is fruit is their ratio.
+
+A pixel on a fruit's rim or between two leaves in front of it is part fruit, part leaf, and a fruit
+seen through leaves is mostly such pixels: counted whole they read a fifth-visible fruit as a third
+(rendered rows, truth visible 0.1-0.2: 1.4x). So each pixel next to a fruit-coloured one counts the
+share of fruit in its chromaticity, on the line from the box's surroundings to the flight's fruit.
 """
 
 from __future__ import annotations
@@ -27,6 +33,12 @@ def _hsv(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2HSV)
 
 
+def _chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """(..., 2) r and g over r + g + b: a colour without its brightness, so shade does not read as leaf."""
+    x = np.asarray(rgb, np.float64)
+    return x[..., :2] / (x.sum(axis=-1, keepdims=True) + 1e-6)
+
+
 def _clip_boxes(boxes: np.ndarray, shape: tuple[int, ...], grow: float = 0.0) -> np.ndarray:
     """Integer pixel ranges [x1, x2) x [y1, y2) of xyxy boxes grown by `grow` of their size per side."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
@@ -42,13 +54,14 @@ def _clip_boxes(boxes: np.ndarray, shape: tuple[int, ...], grow: float = 0.0) ->
 
 
 class FruitColour:
-    """P(fruit | colour) as a lookup table on HSV; `fruit_pixels` counts the pixels above one half."""
+    """P(fruit | colour) as a lookup table on HSV, and the fruit's chromaticity; `fruit_pixels` measures."""
 
-    def __init__(self, fruit_hist: np.ndarray, background_hist: np.ndarray) -> None:
+    def __init__(self, fruit_hist: np.ndarray, background_hist: np.ndarray, fruit_chroma: np.ndarray) -> None:
         f = fruit_hist / max(float(fruit_hist.sum()), 1.0)
         b = background_hist / max(float(background_hist.sum()), 1.0)
         # equal priors: a colour is fruit when fruit boxes show it more often than the background does
         self.table = (f / np.maximum(f + b, 1e-12) * 255.0).astype(np.float32)
+        self.fruit_chroma = np.asarray(fruit_chroma, np.float64).reshape(2)
         self.fruit_samples = int(fruit_hist.sum())
         self.background_samples = int(background_hist.sum())
 
@@ -62,9 +75,11 @@ class FruitColour:
     ) -> FruitColour:
         """From (rgb, boxes xyxy, scores) per frame: fruit colours from the middle of boxes scoring
         `min_score` or more (shrunk by `core` of their size per side, away from leaves at the rim),
-        background from every pixel outside all boxes grown by `exclude_grow`."""
+        background from every pixel outside all boxes grown by `exclude_grow`. The fruit's chromaticity
+        is the median over those middles of the pixels the table then calls surely fruit."""
         fruit = np.zeros(_BINS, np.float32)
         back = np.zeros(_BINS, np.float32)
+        cores = []
         for rgb, boxes, scores in samples:
             hsv = _hsv(rgb)
             fmask = np.zeros(hsv.shape[:2], np.uint8)
@@ -76,24 +91,48 @@ class FruitColour:
                 bmask[y1:y2, x1:x2] = 0
             fruit += cv2.calcHist([hsv], [0, 1, 2], fmask, list(_BINS), _RANGES)
             back += cv2.calcHist([hsv], [0, 1, 2], bmask, list(_BINS), _RANGES)
+            cores.append((rgb[fmask > 0], hsv[fmask > 0]))
         if fruit.sum() == 0:
             raise ValueError(f"fruit colour: no box scored >= {min_score}, so no fruit colour to learn")
-        return cls(fruit, back)
+        model = cls(fruit, back, np.zeros(2))
+        rgb_core = np.concatenate([c for c, _ in cores])
+        p = model._lookup(np.concatenate([h for _, h in cores]).astype(np.int32))
+        sure = rgb_core[p > 200] if np.count_nonzero(p > 200) >= 20 else rgb_core[p > 127]
+        model.fruit_chroma = np.median(_chromaticity(sure if len(sure) else rgb_core), axis=0)
+        return model
+
+    def _lookup(self, hsv: np.ndarray) -> np.ndarray:
+        return self.table[tuple((hsv[..., c] * n) // top for c, (n, top) in enumerate(zip(_BINS, _TOPS)))]
 
     def probability(self, rgb: np.ndarray) -> np.ndarray:
         """(H, W) P(fruit | colour) in 0..255: the table looked up at each pixel's HSV bin."""
-        hsv = _hsv(rgb).astype(np.int32)
-        return self.table[tuple((hsv[..., c] * n) // top for c, (n, top) in enumerate(zip(_BINS, _TOPS)))]
+        return self._lookup(_hsv(rgb).astype(np.int32))
 
-    def fruit_pixels(self, rgb: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """Per xyxy box, how many of its pixels are fruit."""
+    def fruit_pixels(self, rgb: np.ndarray, boxes: np.ndarray, ring: float = 0.5) -> np.ndarray:
+        """Per xyxy box, its fruit area in pixels. Each pixel within one of a fruit-coloured pixel adds
+        its share of fruit: its chromaticity projected on the line from the box's surroundings (the
+        median of the pixels that are not fruit in a ring `ring` of the box's size wide) to the fruit's,
+        clipped to 0..1. Pixels far from fruit colour add nothing, so sunlit soil stays out."""
         boxes = np.asarray(boxes).reshape(-1, 4)
         if not len(boxes):
-            return np.zeros(0, np.int64)
-        mask = (self.probability(rgb) > 127).astype(np.uint8)
-        integral = cv2.integral(mask)  # (H+1, W+1): any box's sum in four lookups
-        x1, y1, x2, y2 = _clip_boxes(boxes, mask.shape).T
-        return (integral[y2, x2] - integral[y1, x2] - integral[y2, x1] + integral[y1, x1]).astype(np.int64)
+            return np.zeros(0)
+        fruit = self.probability(rgb) > 127
+        near = cv2.dilate(fruit.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        chroma = _chromaticity(rgb)
+        scene = np.median(chroma[~fruit], axis=0) if np.any(~fruit) else chroma.reshape(-1, 2).mean(axis=0)
+        out = np.zeros(len(boxes))
+        for k, ((x1, y1, x2, y2), (gx1, gy1, gx2, gy2)) in enumerate(
+            zip(_clip_boxes(boxes, fruit.shape), _clip_boxes(boxes, fruit.shape, ring))
+        ):
+            if x2 <= x1 or y2 <= y1:
+                continue
+            around = ~fruit[gy1:gy2, gx1:gx2]
+            around[y1 - gy1 : y2 - gy1, x1 - gx1 : x2 - gx1] = False
+            back = np.median(chroma[gy1:gy2, gx1:gx2][around], axis=0) if np.count_nonzero(around) > 5 else scene
+            axis = self.fruit_chroma - back
+            share = ((chroma[y1:y2, x1:x2] - back) @ axis) / max(float(axis @ axis), 1e-9)
+            out[k] = float(np.sum(np.clip(share, 0.0, 1.0) * near[y1:y2, x1:x2]))
+        return out
 
 
 def flight_fruit_pixels(
@@ -102,7 +141,7 @@ def flight_fruit_pixels(
     tracks: dict[tuple[str, int], Tracks],
     sample_frames: int = 40,
 ) -> dict[tuple[str, int], np.ndarray] | None:
-    """Per frame with tracks, the fruit pixels in each tracked box (aligned with `Tracks.boxes_xyxy`).
+    """Per frame with tracks, the fruit area in pixels of each tracked box (aligned with `Tracks.boxes_xyxy`).
 
     The colour model learns from the detections of `sample_frames` frames spread over the flight.
     None when no detection is confident enough to learn fruit colour from.

@@ -78,9 +78,11 @@ class Landmarks:
     merged_keys: list[list[tuple[str, int]]] = field(default_factory=list)  # all tracks of each landmark
     metric: bool = True  # False after incremental mapping without poses (unknown scale)
     stats: dict = field(default_factory=dict)
-    # per landmark, each observation's box area over that of the whole fruit at the landmark's depth
-    # (with poses only): how much of the fruit each view showed
+    # per landmark and observation (with poses only), how much of the fruit the view showed: the box's
+    # area over that of the whole fruit's box at the landmark's depth, and the box's fruit area over the
+    # whole fruit's image (NaN where the frame's fruit pixels were not measured)
     seen_share: list[np.ndarray] = field(default_factory=list)
+    fruit_share: list[np.ndarray] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -384,33 +386,34 @@ def triangulate_known_poses(
             add(c)
     lm = _collect(rec, point_key, cfg, stats=stats, prior_pids=prior_pids, tol_1m=radius_px_at_1m)
     lm.merged_keys = [point_keys.get(pid, [k]) for pid, k in zip(lm.point_ids, lm.keys)]
-    lm.seen_share = [_seen_shares(rec, pid, box_angles, fruit_sr, cfg.fruit_radius_m) for pid in lm.point_ids]
+    shares = [_seen_shares(rec, pid, box_angles, fruit_sr, cfg.fruit_radius_m) for pid in lm.point_ids]
+    lm.seen_share = [box for box, _ in shares]
+    lm.fruit_share = [fruit for _, fruit in shares]
     return lm
 
 
-def _seen_shares(rec, pid: int, box_angles: dict, fruit_sr: dict, radius_m: float) -> np.ndarray:
+def _seen_shares(
+    rec, pid: int, box_angles: dict, fruit_sr: dict, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """How much of the fruit each observation of point `pid` showed: its box area over the box of a
-    whole fruit of `radius_m` at the point, and at most its fruit pixels over the fruit's whole image.
+    whole fruit of `radius_m` at the point, and its fruit area over the whole fruit's image (NaN where
+    not measured). A box tells the extent of what showed, the fruit pixels how much of it is fruit: a
+    box on sunlit soil, or on a fruit behind a lattice of leaves, has little.
 
-    A box tells the extent of what showed, the pixels how much of it is fruit: a box on sunlit soil,
-    or on a fruit behind a lattice of leaves, has few. Where both are sure (rendered row-1 flight, every
-    box scoring >= 0.3) the two agree: medians within 0.05 in every tenth of the truth's visible share.
     A fruit off the optical axis images larger than pi (f r / z)^2: by 1 / cos(theta), its solid angle
     pi r^2 / d^2 spread over 1 / cos^3(theta) of image plane per steradian, with d = z / cos(theta).
     """
     p = rec.point3D(pid)
-    out = []
+    box, fruit = [], []
     for el in p.track.elements:
         pc = rec.image(el.image_id).cam_from_world() * p.xyz
         z = pc[2]
         whole = (radius_m / z) ** 2 * np.linalg.norm(pc) / z  # (r / z)^2 / cos(theta), in rad^2
         key = (el.image_id, el.point2D_idx)
         w, h = box_angles[key]
-        share = w * h / (4.0 * whole)
-        if key in fruit_sr:
-            share = min(share, fruit_sr[key] / (np.pi * whole))
-        out.append(share)
-    return np.array(out)
+        box.append(w * h / (4.0 * whole))
+        fruit.append(fruit_sr[key] / (np.pi * whole) if key in fruit_sr else np.nan)
+    return np.array(box), np.array(fruit)
 
 
 def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lambda c: 0.0) -> int:
