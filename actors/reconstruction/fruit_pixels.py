@@ -128,7 +128,8 @@ class FruitColour:
                 continue
             around = ~fruit[gy1:gy2, gx1:gx2]
             around[y1 - gy1 : y2 - gy1, x1 - gx1 : x2 - gx1] = False
-            back = np.median(chroma[gy1:gy2, gx1:gx2][around], axis=0) if np.count_nonzero(around) > 5 else scene
+            ring_px = chroma[gy1:gy2, gx1:gx2][around]
+            back = np.median(ring_px, axis=0) if len(ring_px) > 5 else scene
             axis = self.fruit_chroma - back
             share = ((chroma[y1:y2, x1:x2] - back) @ axis) / max(float(axis @ axis), 1e-9)
             out[k] = float(np.sum(np.clip(share, 0.0, 1.0) * near[y1:y2, x1:x2]))
