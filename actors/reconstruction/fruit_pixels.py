@@ -56,12 +56,19 @@ def _clip_boxes(boxes: np.ndarray, shape: tuple[int, ...], grow: float = 0.0) ->
 class FruitColour:
     """P(fruit | colour) as a lookup table on HSV, and the fruit's chromaticity; `fruit_pixels` measures."""
 
-    def __init__(self, fruit_hist: np.ndarray, background_hist: np.ndarray, fruit_chroma: np.ndarray) -> None:
+    def __init__(
+        self,
+        fruit_hist: np.ndarray,
+        background_hist: np.ndarray,
+        fruit_chroma: np.ndarray,
+        background_chroma: np.ndarray,
+    ) -> None:
         f = fruit_hist / max(float(fruit_hist.sum()), 1.0)
         b = background_hist / max(float(background_hist.sum()), 1.0)
         # equal priors: a colour is fruit when fruit boxes show it more often than the background does
         self.table = (f / np.maximum(f + b, 1e-12) * 255.0).astype(np.float32)
         self.fruit_chroma = np.asarray(fruit_chroma, np.float64).reshape(2)
+        self.background_chroma = np.asarray(background_chroma, np.float64).reshape(2)
         self.fruit_samples = int(fruit_hist.sum())
         self.background_samples = int(background_hist.sum())
 
@@ -76,10 +83,11 @@ class FruitColour:
         """From (rgb, boxes xyxy, scores) per frame: fruit colours from the middle of boxes scoring
         `min_score` or more (shrunk by `core` of their size per side, away from leaves at the rim),
         background from every pixel outside all boxes grown by `exclude_grow`. The fruit's chromaticity
-        is the median over those middles of the pixels the table then calls surely fruit."""
+        is the median over those middles of the pixels the table then calls surely fruit; the
+        background's, of every 16th background pixel."""
         fruit = np.zeros(_BINS, np.float32)
         back = np.zeros(_BINS, np.float32)
-        cores = []
+        cores, scene = [], []
         for rgb, boxes, scores in samples:
             hsv = _hsv(rgb)
             fmask = np.zeros(hsv.shape[:2], np.uint8)
@@ -92,9 +100,12 @@ class FruitColour:
             fruit += cv2.calcHist([hsv], [0, 1, 2], fmask, list(_BINS), _RANGES)
             back += cv2.calcHist([hsv], [0, 1, 2], bmask, list(_BINS), _RANGES)
             cores.append((rgb[fmask > 0], hsv[fmask > 0]))
+            scene.append(rgb[bmask > 0][::16])
         if fruit.sum() == 0:
             raise ValueError(f"fruit colour: no box scored >= {min_score}, so no fruit colour to learn")
-        model = cls(fruit, back, np.zeros(2))
+        scene_px = np.concatenate(scene)
+        scene_chroma = np.median(_chromaticity(scene_px), axis=0) if len(scene_px) else np.full(2, 1 / 3)
+        model = cls(fruit, back, np.zeros(2), scene_chroma)
         rgb_core = np.concatenate([c for c, _ in cores])
         p = model._lookup(np.concatenate([h for _, h in cores]).astype(np.int32))
         sure = rgb_core[p > 200] if np.count_nonzero(p > 200) >= 20 else rgb_core[p > 127]
@@ -111,28 +122,30 @@ class FruitColour:
     def fruit_pixels(self, rgb: np.ndarray, boxes: np.ndarray, ring: float = 0.5) -> np.ndarray:
         """Per xyxy box, its fruit area in pixels. Each pixel within one of a fruit-coloured pixel adds
         its share of fruit: its chromaticity projected on the line from the box's surroundings (the
-        median of the pixels that are not fruit in a ring `ring` of the box's size wide) to the fruit's,
-        clipped to 0..1. Pixels far from fruit colour add nothing, so sunlit soil stays out."""
+        median of the pixels that are not fruit in a ring `ring` of the box's size wide, or the flight's
+        background where the ring has none) to the fruit's, clipped to 0..1. Pixels far from fruit
+        colour add nothing, so sunlit soil stays out. Works on each box's neighbourhood only."""
         boxes = np.asarray(boxes).reshape(-1, 4)
-        if not len(boxes):
-            return np.zeros(0)
-        fruit = self.probability(rgb) > 127
-        near = cv2.dilate(fruit.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        chroma = _chromaticity(rgb)
-        scene = np.median(chroma[~fruit], axis=0) if np.any(~fruit) else chroma.reshape(-1, 2).mean(axis=0)
         out = np.zeros(len(boxes))
+        shape = np.shape(rgb)
         for k, ((x1, y1, x2, y2), (gx1, gy1, gx2, gy2)) in enumerate(
-            zip(_clip_boxes(boxes, fruit.shape), _clip_boxes(boxes, fruit.shape, ring))
+            zip(_clip_boxes(boxes, shape), _clip_boxes(boxes, shape, ring))
         ):
             if x2 <= x1 or y2 <= y1:
                 continue
-            around = ~fruit[gy1:gy2, gx1:gx2]
-            around[y1 - gy1 : y2 - gy1, x1 - gx1 : x2 - gx1] = False
-            ring_px = chroma[gy1:gy2, gx1:gx2][around]
-            back = np.median(ring_px, axis=0) if len(ring_px) > 5 else scene
+            crop = rgb[gy1:gy2, gx1:gx2]
+            fruit = self.probability(crop) > 127
+            inside = (slice(y1 - gy1, y2 - gy1), slice(x1 - gx1, x2 - gx1))
+            near = cv2.dilate(fruit.astype(np.uint8), np.ones((3, 3), np.uint8))[inside]
+            chroma = _chromaticity(crop)
+            around = ~fruit
+            around[inside] = False
+            back = (
+                np.median(chroma[around], axis=0) if np.count_nonzero(around) > 5 else self.background_chroma
+            )
             axis = self.fruit_chroma - back
-            share = ((chroma[y1:y2, x1:x2] - back) @ axis) / max(float(axis @ axis), 1e-9)
-            out[k] = float(np.sum(np.clip(share, 0.0, 1.0) * near[y1:y2, x1:x2]))
+            share = ((chroma[inside] - back) @ axis) / max(float(axis @ axis), 1e-9)
+            out[k] = float(np.sum(np.clip(share, 0.0, 1.0) * near))
         return out
 
 
