@@ -63,7 +63,7 @@ class FrameObservations:
     uv: np.ndarray  # (K, 2)
     box_size_px: np.ndarray  # (K,) mean of box width and height
     box_wh_px: np.ndarray | None = None  # (K, 2) box width and height (None: box_size_px for both)
-    fruit_px: np.ndarray | None = None  # (K,) fruit-coloured pixels in each box (None: pixels not read)
+    fruit_px: np.ndarray | None = None  # (K,) fruit area in pixels of each box (None: pixels not read)
 
 
 @dataclass
