@@ -124,6 +124,7 @@ class SimFlightController:
         self.has_flown = False
         self._armed_ns = 0
         self._landed_since_ns: int | None = None
+        self._imu_prev: tuple[int, tuple[float, float, float]] | None = None  # (stamp, world velocity)
         self._failsafe_ns = 0
         self._setpoint_times: deque[int] = deque(maxlen=16)
         self._last_setpoint_ns: int | None = None
@@ -457,6 +458,18 @@ class SimFlightController:
         self._next_ns[name] = nxt if nxt > now_ns else now_ns + interval  # keep the phase, never burst
         return True
 
+    def _specific_force(self, now_ns: int, quad: Quadrotor) -> tuple[float, float, float]:
+        """The accelerometer's reading (body FLU): the mean acceleration over its sample interval (its
+        anti-alias filter), which also carries a touchdown's sudden stop that the quadrotor's
+        instantaneous acceleration (zero once on the ground) does not."""
+        v = (quad.vx, quad.vy, quad.vz)
+        prev, self._imu_prev = self._imu_prev, (now_ns, v)
+        if prev is None or now_ns <= prev[0]:
+            return quad.specific_force_body()
+        dt = (now_ns - prev[0]) * 1e-9
+        ax, ay, az = ((v[i] - prev[1][i]) / dt for i in range(3))
+        return quad.world_to_body(ax, ay, az + quad.params.gravity_mps2)
+
     def telemetry(self, now_ns: int, quad: Quadrotor) -> None:
         """Encode every stream that is due at `now_ns` into the output buffer."""
         mav = self.mav
@@ -483,7 +496,7 @@ class SimFlightController:
             cfg = self.config
             noise = self.rng.standard_normal(6).tolist()
             na, ng = cfg.imu_accel_noise_mps2, cfg.imu_gyro_noise_rps
-            fx, fy, fz = quad.specific_force_body()
+            fx, fy, fz = self._specific_force(now_ns, quad)
             acc = frames.flu_to_frd_xyz(fx + noise[0] * na, fy + noise[1] * na, fz + noise[2] * na)
             gyro = (w_frd[0] + noise[3] * ng, w_frd[1] + noise[4] * ng, w_frd[2] + noise[5] * ng)
             mag = frames.flu_to_frd_xyz(*quad.world_to_body(*_MAG_ENU_GAUSS))

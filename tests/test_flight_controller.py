@@ -227,6 +227,31 @@ def test_telemetry_by_hand():
     assert sys_status.battery_remaining == 100 and 16000 < sys_status.voltage_battery <= 16800
 
 
+def test_imu_reads_a_touchdowns_stop():
+    """A vehicle dropped from 0.5 m with its motors still: weightless as it falls (but for the air's
+    drag, which grows with speed), 1 g at rest, and the
+    sudden stop in the sample of touchdown, so the readings integrate to the velocity change (none)."""
+    cfg = FcConfig(imu_accel_noise_mps2=0.0)
+    fc = SimFlightController(config=cfg, rng=np.random.default_rng(0))
+    quad = Quadrotor(position_m=(0.0, 0.0, 0.5))
+    quad.on_ground = False
+    g, dt, zacc = quad.params.gravity_mps2, 0.001, []
+    for k in range(600):  # 0.6 s at 1 kHz physics; HIGHRES_IMU at its 100 Hz
+        quad.step(dt, [0.0] * 4)
+        fc.telemetry(int(round((k + 1) * dt * 1e9)), quad)
+        zacc += [m.zacc for m in mavlink.MAVLink(None).parse_buffer(fc.take_output()) or []
+                 if m.get_type() == "HIGHRES_IMU"]  # fmt: skip
+    zacc = np.array(zacc)
+    assert quad.on_ground and quad.touchdown_speed_mps > 3.0
+    stop = int(np.argmin(zacc))  # FRD: an upward push reads negative
+    drag = quad.params.linear_drag_n_per_mps * quad.touchdown_speed_mps / quad.params.mass_kg
+    assert np.all(np.abs(zacc[1:stop]) <= drag + 1e-6)  # falling: weightless but for drag
+    np.testing.assert_allclose(zacc[stop + 1 :], -g, atol=1e-6)  # resting on the ground
+    assert -zacc[stop] > 0.5 * quad.touchdown_speed_mps / 0.01
+    # over every interval after the first sample, the readings minus gravity sum to the change in velocity
+    np.testing.assert_allclose(np.sum(-zacc[1:] - g) * 0.01, 0.0, atol=0.02)
+
+
 def test_message_interval_and_requests():
     fc = SimFlightController(rng=np.random.default_rng(0))
     quad = Quadrotor()
