@@ -47,8 +47,9 @@ def test_small_tree_with_the_shipped_detector():
 @pytest.mark.skipif(not os.environ.get("CANOPY_FULL_ACCEPTANCE"), reason="renders 3 rows of 400 frames")
 @pytest.mark.parametrize("seed", [int(s) for s in os.environ.get("CANOPY_ROW_SEEDS", "0,1,2").split(",")])
 def test_row_of_five_trees_with_the_shipped_detector(seed):
-    """Issue 6 (b) from pixels. Measured (seeds 0, 1, 2): -3.8%, 0.0%, 0.0%; precision 0.88, 0.86, 0.85;
-    recall 0.85, 0.86, 0.85. Held out (seeds 3, 4, 5): +12.1%, +4.8%, +12.0% (issue 6 stays open)."""
+    """Issue 6 (b) from pixels. Measured (seeds 0, 1, 2): -3.8%, -2.7%, -3.7%; precision 0.88, 0.86, 0.88;
+    recall 0.85, 0.84, 0.85. Seeds 3-8 (CANOPY_ROW_SEEDS=3,4,5,6,7,8): +3.0%, 0.0%, +8.0%, +2.6%,
+    0.0%, -11.8% (seed 5: a glimpse and a misplaced fruit; seed 8: fruit the detector never finds)."""
     result, s = _count_from_pixels(row_of_five_flight(seed, 640, 480, STEP_M, render_images=True))
     assert abs(s["error_pct"]) <= 5.0 and s["precision"] >= 0.8 and s["recall"] >= 0.8
     assert s["tree_accuracy"] >= 0.9
