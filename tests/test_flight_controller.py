@@ -229,8 +229,8 @@ def test_telemetry_by_hand():
 
 def test_imu_reads_a_touchdowns_stop():
     """A vehicle dropped from 0.5 m with its motors still: weightless as it falls (but for the air's
-    drag, which grows with speed), 1 g at rest, and the
-    sudden stop in the sample of touchdown, so the readings integrate to the velocity change (none)."""
+    drag, which grows with speed), 1 g at rest, and the sudden stop in the sample of touchdown, so the
+    readings integrate to the velocity change (none)."""
     cfg = FcConfig(imu_accel_noise_mps2=0.0)
     fc = SimFlightController(config=cfg, rng=np.random.default_rng(0))
     quad = Quadrotor(position_m=(0.0, 0.0, 0.5))
