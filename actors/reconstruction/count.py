@@ -270,8 +270,13 @@ def count_flight(
     t3 = time.perf_counter()
     if landmarks.metric:
         clusters = cluster_landmarks(landmarks.xyz, landmarks.n_obs, cfg.fruit_radius_m, cfg.eps_radii)
-        shares = (landmarks.seen_share, cfg.min_seen_share, landmarks.fruit_share, cfg.min_seen_fruit_share)
-        seen = seen_views(clusters, *shares)
+        seen = seen_views(
+            clusters,
+            landmarks.seen_share,
+            cfg.min_seen_share,
+            fruit_share=landmarks.fruit_share,
+            min_fruit_share=cfg.min_seen_fruit_share,
+        )
         glimpsed = int(np.sum(seen < cfg.min_seen_views))  # reported: fruit seen, but never well enough
         clusters = clusters.subset(seen >= cfg.min_seen_views)
     else:  # unknown scale: no metric neighbourhood, so every landmark stands for one fruit

@@ -39,6 +39,18 @@ def _chromaticity(rgb: np.ndarray) -> np.ndarray:
     return x[..., :2] / (x.sum(axis=-1, keepdims=True) + 1e-6)
 
 
+def _ratio_table(fruit_hist: np.ndarray, background_hist: np.ndarray) -> np.ndarray:
+    """P(fruit | colour) in 0..255 per HSV bin, with equal priors: a colour is fruit when fruit boxes
+    show it more often than the background does."""
+    f = fruit_hist / max(float(fruit_hist.sum()), 1.0)
+    b = background_hist / max(float(background_hist.sum()), 1.0)
+    return (f / np.maximum(f + b, 1e-12) * 255.0).astype(np.float32)
+
+
+def _lookup(table: np.ndarray, hsv: np.ndarray) -> np.ndarray:
+    return table[tuple((hsv[..., c] * n) // top for c, (n, top) in enumerate(zip(_BINS, _TOPS)))]
+
+
 def _clip_boxes(boxes: np.ndarray, shape: tuple[int, ...], grow: float = 0.0) -> np.ndarray:
     """Integer pixel ranges [x1, x2) x [y1, y2) of xyxy boxes grown by `grow` of their size per side."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
@@ -63,10 +75,7 @@ class FruitColour:
         fruit_chroma: np.ndarray,
         background_chroma: np.ndarray,
     ) -> None:
-        f = fruit_hist / max(float(fruit_hist.sum()), 1.0)
-        b = background_hist / max(float(background_hist.sum()), 1.0)
-        # equal priors: a colour is fruit when fruit boxes show it more often than the background does
-        self.table = (f / np.maximum(f + b, 1e-12) * 255.0).astype(np.float32)
+        self.table = _ratio_table(fruit_hist, background_hist)
         self.fruit_chroma = np.asarray(fruit_chroma, np.float64).reshape(2)
         self.background_chroma = np.asarray(background_chroma, np.float64).reshape(2)
         self.fruit_samples = int(fruit_hist.sum())
@@ -105,19 +114,15 @@ class FruitColour:
             raise ValueError(f"fruit colour: no box scored >= {min_score}, so no fruit colour to learn")
         scene_px = np.concatenate(scene)
         scene_chroma = np.median(_chromaticity(scene_px), axis=0) if len(scene_px) else np.full(2, 1 / 3)
-        model = cls(fruit, back, np.zeros(2), scene_chroma)
         rgb_core = np.concatenate([c for c, _ in cores])
-        p = model._lookup(np.concatenate([h for _, h in cores]).astype(np.int32))
+        p = _lookup(_ratio_table(fruit, back), np.concatenate([h for _, h in cores]).astype(np.int32))
         sure = rgb_core[p > 200] if np.count_nonzero(p > 200) >= 20 else rgb_core[p > 127]
-        model.fruit_chroma = np.median(_chromaticity(sure if len(sure) else rgb_core), axis=0)
-        return model
-
-    def _lookup(self, hsv: np.ndarray) -> np.ndarray:
-        return self.table[tuple((hsv[..., c] * n) // top for c, (n, top) in enumerate(zip(_BINS, _TOPS)))]
+        fruit_chroma = np.median(_chromaticity(sure if len(sure) else rgb_core), axis=0)
+        return cls(fruit, back, fruit_chroma, scene_chroma)
 
     def probability(self, rgb: np.ndarray) -> np.ndarray:
         """(H, W) P(fruit | colour) in 0..255: the table looked up at each pixel's HSV bin."""
-        return self._lookup(_hsv(rgb).astype(np.int32))
+        return _lookup(self.table, _hsv(rgb).astype(np.int32))
 
     def fruit_pixels(self, rgb: np.ndarray, boxes: np.ndarray, ring: float = 0.5) -> np.ndarray:
         """Per xyxy box, its fruit area in pixels. Each pixel within one of a fruit-coloured pixel adds
