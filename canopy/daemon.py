@@ -21,7 +21,7 @@ import math
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -111,36 +111,17 @@ def load_mission(cfg: VehicleConfig):
 
 
 def vehicle_settings(cfg: VehicleConfig):
-    """`VehicleSettings` for `add_vehicle` from the vehicle file."""
+    """`VehicleSettings` for `add_vehicle`: the file's sections are the actors' configs."""
     from actors.autopilot.protocol import AutopilotConfig
-    from actors.controller.geometric import ControllerConfig
-    from actors.estimator.actor import vio_config_from_dict
-    from actors.estimator.vio import VioConfig
-    from actors.planner.rappids import PlannerConfig
     from canopy.vehicle_graph import VehicleSettings
 
-    est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
-    where = f"{cfg.source}: estimator.vio"
-    try:
-        vio = vio_config_from_dict(dict(est.vio), where) if est.vio else VioConfig()
-    except (TypeError, ValueError) as exc:
-        raise VehicleConfigError(str(exc) if str(exc).startswith(where) else f"{where}: {exc}") from None
+    est = cfg.estimator
     return VehicleSettings(
         estimator_mode=est.mode,
-        vio=vio,
+        vio=est.vio,
         odometry_rate_hz=est.odometry_rate_hz,
-        planner=PlannerConfig(
-            vehicle_radius_m=pc.vehicle_radius_m,
-            safety_margin_m=pc.safety_margin_m,
-            max_speed_mps=pc.max_speed_mps,
-            candidates_per_frame=pc.candidates_per_frame,
-        ),
-        controller=ControllerConfig(
-            mass_kg=cc.mass_kg,
-            rate_hz=cc.rate_hz,
-            max_tilt_rad=math.radians(cc.max_tilt_deg),
-            max_thrust_n=cc.max_thrust_n,
-        ),
+        planner=cfg.planner,
+        controller=cfg.controller,
         autopilot=AutopilotConfig(),  # unused: the daemon passes its own TIMESYNC link
     )
 
@@ -271,21 +252,9 @@ def build_daemon_graph(
 
     if cfg.detector.enabled:
         from actors.detector.actor import DetectorActor
-        from actors.detector.yolo import DetectorConfig
 
         det = cfg.detector
-        g.add(
-            DetectorActor(
-                "detector",
-                DetectorConfig(
-                    model_path=cfg.resolve(det.model_path),
-                    conf_threshold=det.conf_threshold,
-                    iou_threshold=det.iou_threshold,
-                    intra_op_threads=det.threads,
-                ),
-            ),
-            restart,
-        )
+        g.add(DetectorActor("detector", replace(det, model_path=cfg.resolve(det.model_path))), restart)
         rates["detector"] = f"per RGB frame, {cfg.resolve(det.model_path).name}"
         g.connect("rgb.frames", "detector.frames", Policy.DROP_OLDEST, 1)
 

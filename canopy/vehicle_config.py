@@ -1,7 +1,10 @@
 """The vehicle file: one TOML file per vehicle, validated into typed, frozen dataclasses.
 
-Every field carries its unit in its name or its doc. Every error names the file, the dotted key
-(``cameras.rgb.fx_px``) and what was expected. Defaults describe a Qualcomm RB5 with a RealSense D455
+The planner's, controller's and detector's sections are those actors' own config dataclasses, and
+`estimator.vio` is the VIO's: their keys, units, ranges and help text are declared once, on the actor's
+fields (`runtime.config_schema.setting`), and the same validator checks every section from its type
+hints. Every field carries its unit in its name or its setting. Every error names the file, the dotted
+key (``cameras.rgb.fx_px``) and what was expected. Defaults describe a Qualcomm RB5 with a RealSense D455
 and an RGB camera, talking to PX4 over /dev/ttyHS1 at 921600 baud; see ``configs/rb5.toml``.
 
 Calibration (RGB intrinsics and distortion, the cameras' mounts on the body) has no default: it is
@@ -18,9 +21,16 @@ import math
 import os
 import re
 import sys
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+from actors.controller.geometric import ControllerConfig
+from actors.detector.yolo import DetectorConfig
+from actors.estimator.vio import VioConfig
+from actors.planner.rappids import PlannerConfig
+from actors.telemetry.mqtt import parse_broker
+from runtime.config_schema import SettingsError, expected, from_table, setting
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -29,48 +39,64 @@ else:  # pragma: no cover - Python 3.10 on the vehicle
 
 Matrix4 = tuple[tuple[float, float, float, float], ...]
 
-_VEHICLE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-_ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
-
 
 class VehicleConfigError(ValueError):
     """A vehicle file that does not validate; the message names the file, the key and what was expected."""
 
 
-def _opt(default: Any, kind: str, doc: str, **checks: Any) -> Any:
-    """A config field: `kind` says how the TOML value is checked, `doc` gives the meaning and the unit."""
-    meta = {"kind": kind, "doc": doc, **checks}
-    if isinstance(default, list | dict):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
 # ------------------------------------------------------------------------------------- sections
+
+_ENV = {"match": r"^[A-Za-z_][A-Za-z0-9_]*$", "expected": "an environment variable name (letters, digits, _)"}
+
+
+def _pose(value: Any, key: str) -> Matrix4:
+    """A 4x4 rigid transform: rows of [R | t], R a rotation, last row [0, 0, 0, 1]."""
+    rows_ok = isinstance(value, list) and len(value) == 4
+    if rows_ok:
+        for i, row in enumerate(value):
+            if not (isinstance(row, list) and len(row) == 4):
+                rows_ok = False
+                break
+            for j, v in enumerate(row):
+                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                    raise expected(f"{key}[{i}][{j}]", "a finite number", v)
+    if not rows_ok:
+        raise expected(key, "a 4x4 array of numbers (rows of [R | t], last row [0, 0, 0, 1])", value)
+    m = tuple(tuple(float(v) for v in row) for row in value)
+    if m[3] != (0.0, 0.0, 0.0, 1.0):
+        raise expected(f"{key}[3]", "the last row [0, 0, 0, 1]", value[3])
+    r = [row[:3] for row in m[:3]]
+    rrt = [[sum(r[i][k] * r[j][k] for k in range(3)) for j in range(3)] for i in range(3)]
+    err = max(abs(rrt[i][j] - (1.0 if i == j else 0.0)) for i in range(3) for j in range(3))
+    det = (
+        r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+        - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
+    )
+    if err > 1e-3 or det < 0:
+        raise expected(key, f"a rotation in the upper-left 3x3 (orthonormal, det +1; off by {err:.2g})")
+    return m
 
 
 @dataclass(frozen=True)
 class AutopilotSection:
     """The MAVLink link to PX4."""
 
-    device: str = _opt("/dev/ttyHS1", "str", "serial device of the flight controller (RB5 UART: /dev/ttyHS1)")
-    baud: int = _opt(921600, "int", "serial baud rate (bit/s)", min=1200)
-    url: str | None = _opt(
-        None, "str?", "overrides device/baud: serial:DEVICE:BAUD, udp:HOST:PORT (send to), udpin:HOST:PORT"
+    device: str = setting("/dev/ttyHS1", "serial device of the flight controller (RB5 UART: /dev/ttyHS1)")
+    baud: int = setting(921600, "serial baud rate", unit="bit/s", ge=1200)
+    url: str | None = setting(
+        None, "overrides device/baud: serial:DEVICE:BAUD, udp:HOST:PORT (send to), udpin:HOST:PORT"
     )
-    system_id: int = _opt(
-        1, "int", "MAVLink system id of the vehicle (the companion shares it)", min=1, max=255
+    system_id: int = setting(1, "MAVLink system id of the vehicle (the companion shares it)", ge=1, le=255)
+    component_id: int = setting(
+        191, "MAVLink component id of the companion (191 onboard computer)", ge=1, le=255
     )
-    component_id: int = _opt(
-        191, "int", "MAVLink component id of the companion (191 onboard computer)", min=1, max=255
-    )
-    target_system: int = _opt(1, "int", "system id of the flight controller", min=1, max=255)
-    target_component: int = _opt(
-        1, "int", "component id of the flight controller (1 autopilot)", min=1, max=255
-    )
-    max_thrust_n: float = _opt(30.0, "float", "total thrust (N) at normalised thrust 1.0", gt=0)
-    heartbeat_timeout_s: float = _opt(3.0, "float", "no FC heartbeat for this long (s): link lost", gt=0)
-    odometry_to_fc_hz: float = _opt(
-        30.0, "float", "our estimate to PX4 as ODOMETRY at this rate (Hz); 0 off", ge=0
+    target_system: int = setting(1, "system id of the flight controller", ge=1, le=255)
+    target_component: int = setting(1, "component id of the flight controller (1 autopilot)", ge=1, le=255)
+    max_thrust_n: float = setting(30.0, "total thrust at normalised thrust 1.0", unit="N", gt=0)
+    heartbeat_timeout_s: float = setting(3.0, "no FC heartbeat for this long: link lost", unit="s", gt=0)
+    odometry_to_fc_hz: float = setting(
+        30.0, "our estimate to PX4 as ODOMETRY at this rate; 0 off", unit="Hz", ge=0
     )
 
     @property
@@ -82,28 +108,29 @@ class AutopilotSection:
 class RgbCameraSection:
     """The RGB camera through OpenCV: exactly one of `device`, `pipeline`, `video_file`."""
 
-    enabled: bool = _opt(True, "bool", "false: no RGB camera (no detector either)")
-    device: int | None = _opt(None, "int?", "V4L2 device index (/dev/videoN)", min=0)
-    pipeline: str | None = _opt(
-        None, "str?", "a GStreamer pipeline ending in appsink (e.g. qtiqmmfsrc on the RB5)"
+    enabled: bool = setting(True, "false: no RGB camera (no detector either)")
+    device: int | None = setting(None, "V4L2 device index (/dev/videoN)", ge=0)
+    pipeline: str | None = setting(
+        None, "a GStreamer pipeline ending in appsink (e.g. qtiqmmfsrc on the RB5)"
     )
-    video_file: str | None = _opt(None, "path?", "a video file played in a loop (tests, bench runs)")
-    width_px: int = _opt(1280, "int", "image width (pixels)", min=16)
-    height_px: int = _opt(720, "int", "image height (pixels)", min=16)
-    rate_hz: float = _opt(15.0, "float", "frames published per second (Hz)", gt=0, le=120)
-    time_offset_s: float = _opt(0.0, "float", "added to each frame's arrival time (s); calibrate measures it")
-    fx_px: float | None = _opt(None, "float?", "focal length along x (pixels), from calibration", gt=0)
-    fy_px: float | None = _opt(None, "float?", "focal length along y (pixels), from calibration", gt=0)
-    cx_px: float | None = _opt(None, "float?", "principal point x (pixels), from calibration", ge=0)
-    cy_px: float | None = _opt(None, "float?", "principal point y (pixels), from calibration", ge=0)
-    distortion: tuple[float, ...] | None = _opt(
+    video_file: str | None = setting(None, "a video file played in a loop (tests, bench runs)", kind="path")
+    width_px: int = setting(1280, "image width", unit="pixels", ge=16)
+    height_px: int = setting(720, "image height", unit="pixels", ge=16)
+    rate_hz: float = setting(15.0, "frames published per second", unit="Hz", gt=0, le=120)
+    time_offset_s: float = setting(
+        0.0, "added to each frame's arrival time; calibrate measures it", unit="s"
+    )
+    fx_px: float | None = setting(None, "focal length along x (pixels), from calibration", gt=0)
+    fy_px: float | None = setting(None, "focal length along y (pixels), from calibration", gt=0)
+    cx_px: float | None = setting(None, "principal point x (pixels), from calibration", ge=0)
+    cy_px: float | None = setting(None, "principal point y (pixels), from calibration", ge=0)
+    distortion: tuple[float, ...] | None = setting(
+        None, "OpenCV distortion k1, k2, p1, p2, k3 (dimensionless), from calibration", lengths=(4, 5, 8)
+    )
+    body_from_camera: Matrix4 | None = setting(
         None,
-        "floats?",
-        "OpenCV distortion k1, k2, p1, p2, k3 (dimensionless), from calibration",
-        lengths=(4, 5, 8),
-    )
-    body_from_camera: Matrix4 | None = _opt(
-        None, "matrix4?", "4x4 pose of the camera (OpenCV axes) in the body (FLU); translation in m"
+        "4x4 pose of the camera (OpenCV axes) in the body (FLU); translation in m",
+        parse=_pose,
     )
 
 
@@ -111,165 +138,163 @@ class RgbCameraSection:
 class D455Section:
     """The RealSense D455: depth and infrared pair for the planner and the estimator, and its IMU."""
 
-    enabled: bool = _opt(True, "bool", "false: no D455 (then imu.source must be flight_controller)")
-    serial: str = _opt("", "str", "serial number of the camera; empty takes the first D455 found")
-    width_px: int = _opt(
+    enabled: bool = setting(True, "false: no D455 (then imu.source must be flight_controller)")
+    serial: str = setting("", "serial number of the camera; empty takes the first D455 found")
+    width_px: int = setting(
         848,
-        "int",
         "depth and infrared width (pixels): 424, 480, 640, 848 or 1280",
         choices=(424, 480, 640, 848, 1280),
     )
-    height_px: int = _opt(
+    height_px: int = setting(
         480,
-        "int",
         "depth and infrared height (pixels): 240, 270, 360, 480 or 720",
         choices=(240, 270, 360, 480, 720),
     )
-    rate_hz: int = _opt(
-        30, "int", "depth and infrared frame rate (Hz): 5, 15, 30, 60 or 90", choices=(5, 15, 30, 60, 90)
+    rate_hz: int = setting(
+        30, "depth and infrared frame rate (Hz): 5, 15, 30, 60 or 90", choices=(5, 15, 30, 60, 90)
     )
-    gyro_rate_hz: int = _opt(400, "int", "gyro rate (Hz): 200 or 400", choices=(200, 400))
-    accel_rate_hz: int = _opt(250, "int", "accelerometer rate (Hz): 63 or 250", choices=(63, 250))
-    emitter: str = _opt(
+    gyro_rate_hz: int = setting(400, "gyro rate (Hz): 200 or 400", choices=(200, 400))
+    accel_rate_hz: int = setting(250, "accelerometer rate (Hz): 63 or 250", choices=(63, 250))
+    emitter: str = setting(
         "off",
-        "str",
         "IR projector: off (clean infrared for VIO; sunlight swamps it outdoors) or on",
         choices=("off", "on"),
     )
-    max_depth_m: float = _opt(6.0, "float", "depth beyond this (m) is reported invalid (0)", gt=0)
-    body_from_camera: Matrix4 | None = _opt(
-        None, "matrix4?", "4x4 pose of the depth / left infrared camera (OpenCV axes) in the body (FLU); m"
+    max_depth_m: float = setting(6.0, "depth beyond this is reported invalid (0)", unit="m", gt=0)
+    body_from_camera: Matrix4 | None = setting(
+        None,
+        "4x4 pose of the depth / left infrared camera (OpenCV axes) in the body (FLU); m",
+        parse=_pose,
     )
-    camera_from_imu: Matrix4 | None = _opt(
-        None, "matrix4?", "4x4 pose of the D455 IMU in the depth camera; absent: the factory calibration"
+    camera_from_imu: Matrix4 | None = setting(
+        None,
+        "4x4 pose of the D455 IMU in the depth camera; absent: the factory calibration",
+        parse=_pose,
     )
 
 
 @dataclass(frozen=True)
 class CamerasSection:
-    rgb: RgbCameraSection = field(default_factory=RgbCameraSection)
-    d455: D455Section = field(default_factory=D455Section)
+    rgb: RgbCameraSection = setting(default_factory=RgbCameraSection, doc="the RGB camera")
+    d455: D455Section = setting(default_factory=D455Section, doc="the RealSense D455")
 
 
 @dataclass(frozen=True)
 class ImuSection:
-    source: str = _opt(
+    source: str = setting(
         "realsense",
-        "str",
         "realsense (the D455's) or flight_controller (HIGHRES_IMU)",
         choices=("realsense", "flight_controller"),
     )
-    fc_rate_hz: float = _opt(
-        200.0, "float", "HIGHRES_IMU rate asked of the flight controller (Hz)", gt=0, le=1000
+    fc_rate_hz: float = setting(
+        200.0, "HIGHRES_IMU rate asked of the flight controller", unit="Hz", gt=0, le=1000
     )
-    timesync_period_s: float = _opt(
-        0.5, "float", "TIMESYNC exchange period (s) mapping FC time to ours", gt=0
+    timesync_period_s: float = setting(
+        0.5, "TIMESYNC exchange period mapping FC time to ours", unit="s", gt=0
     )
 
 
 @dataclass(frozen=True)
 class EstimatorSection:
-    mode: str = _opt(
-        "vio", "str", "vio (stereo + IMU) or external (PX4's ODOMETRY)", choices=("vio", "external")
+    mode: str = setting("vio", "vio (stereo + IMU) or external (PX4's ODOMETRY)", choices=("vio", "external"))
+    odometry_rate_hz: float = setting(100.0, "odometry published at this rate", unit="Hz", gt=0, le=1000)
+    initial_yaw_rad: float = setting(
+        0.0, "yaw of the body in the world at start (rad); 0 or the mission's origin yaw"
     )
-    odometry_rate_hz: float = _opt(100.0, "float", "odometry published at this rate (Hz)", gt=0, le=1000)
-    initial_yaw_rad: float = _opt(
-        0.0, "float", "yaw of the body in the world at start (rad); 0 or the mission's origin yaw"
-    )
-    vio: dict = _opt(
-        {}, "table", "VIO parameters (actors.estimator.vio.VioConfig fields; noise, tracker tables)"
+    vio: VioConfig = setting(
+        default_factory=VioConfig, doc="the VIO's parameters, with noise, tracker and zupt tables"
     )
 
 
 @dataclass(frozen=True)
-class PlannerSection:
-    max_speed_mps: float = _opt(2.0, "float", "speed limit of planned trajectories (m/s)", gt=0, le=15)
-    vehicle_radius_m: float = _opt(0.25, "float", "radius of a sphere around the vehicle (m)", gt=0)
-    safety_margin_m: float = _opt(0.1, "float", "added to the radius when planning (m)", ge=0)
-    candidates_per_frame: int = _opt(300, "int", "candidate primitives per depth frame", min=1)
+class DetectorSection(DetectorConfig):
+    """The detector's own config, and whether it runs at all."""
 
-
-@dataclass(frozen=True)
-class ControllerSection:
-    mass_kg: float = _opt(1.2, "float", "take-off mass (kg)", gt=0)
-    rate_hz: float = _opt(100.0, "float", "setpoint rate (Hz), 50 to 400", ge=50, le=400)
-    max_tilt_deg: float = _opt(35.0, "float", "tilt limit (degrees)", gt=0, lt=90)
-    max_thrust_n: float = _opt(26.0, "float", "largest collective thrust asked for (N)", gt=0)
-
-
-@dataclass(frozen=True)
-class DetectorSection:
-    enabled: bool = _opt(True, "bool", "false: no detector onboard")
-    model_path: str = _opt("models/fruit.onnx", "path", "the ONNX model (relative: to this file's folder)")
-    conf_threshold: float = _opt(0.25, "float", "class score threshold (0..1)", ge=0, le=1)
-    iou_threshold: float = _opt(0.45, "float", "NMS IoU threshold (0..1)", ge=0, le=1)
-    threads: int = _opt(2, "int", "onnxruntime intra-op threads (0: its default)", min=0)
+    enabled: bool = setting(True, "false: no detector onboard")
 
 
 @dataclass(frozen=True)
 class RecorderSection:
-    enabled: bool = _opt(True, "bool", "false: no flight log")
-    log_dir: str = _opt("/var/lib/canopy/logs", "path", "folder of the MCAP logs (one file per run)")
-    image_encoding: str = _opt(
-        "jpeg", "str", "RGB frames as jpeg (small) or png (lossless)", choices=("jpeg", "png")
+    enabled: bool = setting(True, "false: no flight log")
+    log_dir: str = setting("/var/lib/canopy/logs", "folder of the MCAP logs (one file per run)", kind="path")
+    image_encoding: str = setting(
+        "jpeg", "RGB frames as jpeg (small) or png (lossless)", choices=("jpeg", "png")
     )
-    jpeg_quality: int = _opt(90, "int", "JPEG quality (1..100)", min=1, max=100)
-    min_free_mb: float = _opt(
-        2048.0, "float", "below this free space (MB) images stop; poses and events go on", ge=0
+    jpeg_quality: int = setting(90, "JPEG quality (1..100)", ge=1, le=100)
+    min_free_mb: float = setting(
+        2048.0, "below this free space images stop; poses and events go on", unit="MB", ge=0
     )
-    floor_free_mb: float = _opt(128.0, "float", "below this free space (MB) recording stops", ge=0)
-    chunk_s: float = _opt(
-        1.0, "float", "longest time (s) a message waits in memory before a chunk is written", gt=0
+    floor_free_mb: float = setting(128.0, "below this free space recording stops", unit="MB", ge=0)
+    chunk_s: float = setting(
+        1.0, "longest time a message waits in memory before a chunk is written", unit="s", gt=0
     )
 
 
 @dataclass(frozen=True)
 class TelemetrySection:
-    enabled: bool = _opt(True, "bool", "false: no MQTT telemetry")
-    broker: str = _opt("127.0.0.1:1883", "str", "the MQTT broker, HOST[:PORT]")
-    username: str | None = _opt(None, "str?", "broker user name")
-    password_file: str | None = _opt(None, "path?", "file holding the broker password (mode 0600)")
-    password_env: str | None = _opt(None, "env?", "environment variable holding the broker password")
-    tls: bool = _opt(False, "bool", "TLS to the broker")
-    tls_ca_file: str | None = _opt(None, "path?", "CA certificate (PEM) of the broker; absent: the system's")
-    tls_insecure: bool = _opt(False, "bool", "skip the broker's host name check (a bare IP with its own CA)")
-    command_token_file: str | None = _opt(None, "path?", "file holding the shared command token")
-    command_token_env: str | None = _opt(
-        None, "env?", "environment variable holding the shared command token"
+    enabled: bool = setting(True, "false: no MQTT telemetry")
+    broker: str = setting("127.0.0.1:1883", "the MQTT broker, HOST[:PORT]")
+    username: str | None = setting(None, "broker user name")
+    password_file: str | None = setting(None, "file holding the broker password (mode 0600)", kind="path")
+    password_env: str | None = setting(None, "environment variable holding the broker password", **_ENV)
+    tls: bool = setting(False, "TLS to the broker")
+    tls_ca_file: str | None = setting(
+        None, "CA certificate (PEM) of the broker; absent: the system's", kind="path"
     )
-    state_hz: float = _opt(5.0, "float", "state messages per second (Hz), 2 to 5", gt=0, le=10)
+    tls_insecure: bool = setting(False, "skip the broker's host name check (a bare IP with its own CA)")
+    command_token_file: str | None = setting(None, "file holding the shared command token", kind="path")
+    command_token_env: str | None = setting(
+        None, "environment variable holding the shared command token", **_ENV
+    )
+    state_hz: float = setting(5.0, "state messages per second, 2 to 5", unit="Hz", gt=0, le=10)
 
 
 @dataclass(frozen=True)
 class MissionSection:
-    file: str | None = _opt(
-        None, "path?", "mission JSON (canopy.mission/1); absent: nothing flies (dry or calibration runs)"
+    file: str | None = setting(
+        None, "mission JSON (canopy.mission/1); absent: nothing flies (dry or calibration runs)", kind="path"
     )
 
 
 @dataclass(frozen=True)
 class DaemonSection:
-    land_timeout_s: float = _opt(90.0, "float", "on stop, wait this long (s) for landed and disarmed", gt=0)
-    disarm_timeout_s: float = _opt(
-        5.0, "float", "on stop on the ground, wait this long (s) for disarmed", gt=0
+    land_timeout_s: float = setting(
+        90.0, "on stop, wait this long for landed and disarmed", unit="s", gt=0
     )
-    workers: int = _opt(3, "int", "threads for blocking work (camera reads, inference, disk)", min=1)
+    disarm_timeout_s: float = setting(
+        5.0, "on stop on the ground, wait this long for disarmed", unit="s", gt=0
+    )
+    workers: int = setting(3, "threads for blocking work (camera reads, inference, disk)", ge=1)
+
+
+def _detector_defaults() -> DetectorSection:
+    """The RB5's: the shipped model (relative to the vehicle file), two of its eight cores."""
+    return DetectorSection(model_path="models/fruit.onnx", intra_op_threads=2)
 
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    vehicle_id: str = _opt("rb5-01", "str", "the vehicle's name on MQTT (canopy/<vehicle_id>/...)")
-    autopilot: AutopilotSection = field(default_factory=AutopilotSection)
-    cameras: CamerasSection = field(default_factory=CamerasSection)
-    imu: ImuSection = field(default_factory=ImuSection)
-    estimator: EstimatorSection = field(default_factory=EstimatorSection)
-    planner: PlannerSection = field(default_factory=PlannerSection)
-    controller: ControllerSection = field(default_factory=ControllerSection)
-    detector: DetectorSection = field(default_factory=DetectorSection)
-    recorder: RecorderSection = field(default_factory=RecorderSection)
-    telemetry: TelemetrySection = field(default_factory=TelemetrySection)
-    mission: MissionSection = field(default_factory=MissionSection)
-    daemon: DaemonSection = field(default_factory=DaemonSection)
+    """The vehicle file; the planner, controller and detector sections are those actors' own configs."""
+
+    vehicle_id: str = setting(
+        "rb5-01",
+        "the vehicle's name on MQTT (canopy/<vehicle_id>/...)",
+        match=r"^[A-Za-z0-9_-]{1,64}$",
+        expected="1 to 64 of A-Z a-z 0-9 _ -",
+    )
+    autopilot: AutopilotSection = setting(default_factory=AutopilotSection, doc="the MAVLink link to PX4")
+    cameras: CamerasSection = setting(
+        default_factory=CamerasSection, doc="the cameras", expected="a table with rgb and d455 tables"
+    )
+    imu: ImuSection = setting(default_factory=ImuSection, doc="where the IMU samples come from")
+    estimator: EstimatorSection = setting(default_factory=EstimatorSection, doc="the estimator")
+    planner: PlannerConfig = setting(default_factory=PlannerConfig, doc="the local planner")
+    controller: ControllerConfig = setting(default_factory=ControllerConfig, doc="the trajectory controller")
+    detector: DetectorSection = setting(default_factory=_detector_defaults, doc="the fruit detector")
+    recorder: RecorderSection = setting(default_factory=RecorderSection, doc="the flight log")
+    telemetry: TelemetrySection = setting(default_factory=TelemetrySection, doc="MQTT to the ground station")
+    mission: MissionSection = setting(default_factory=MissionSection, doc="the mission flown")
+    daemon: DaemonSection = setting(default_factory=DaemonSection, doc="the daemon's stop and threads")
     source: str = field(default="<defaults>", compare=False)  # the file it came from
 
     def missing_calibration(self) -> list[str]:
@@ -284,7 +309,7 @@ class VehicleConfig:
             missing.append("cameras.d455.body_from_camera")
         return missing
 
-    def resolve(self, path: str | None) -> Path | None:
+    def resolve(self, path: str | os.PathLike | None) -> Path | None:
         """A path from the file, relative to the file's folder."""
         if path is None:
             return None
@@ -296,185 +321,32 @@ class VehicleConfig:
 
 # ------------------------------------------------------------------------------------- validation
 
-_SECTIONS = {
-    "autopilot": AutopilotSection,
-    "imu": ImuSection,
-    "estimator": EstimatorSection,
-    "planner": PlannerSection,
-    "controller": ControllerSection,
-    "detector": DetectorSection,
-    "recorder": RecorderSection,
-    "telemetry": TelemetrySection,
-    "mission": MissionSection,
-    "daemon": DaemonSection,
-}
-_SECRET_KEYS = {
+_SECRETS = {
     "telemetry.password": "put it in a file (telemetry.password_file) or an environment variable "
     "(telemetry.password_env)",
     "telemetry.command_token": "put it in a file (telemetry.command_token_file) or an environment variable "
     "(telemetry.command_token_env)",
 }
-
-
-def _type_name(value: Any) -> str:
-    return {
-        bool: "a boolean",
-        int: "an integer",
-        float: "a number",
-        str: "a string",
-        list: "an array",
-        dict: "a table",
-    }.get(type(value), type(value).__name__)
-
-
-class _Checker:
-    def __init__(self, source: str) -> None:
-        self.source = source
-
-    def fail(self, key: str, expected: str, value: Any = MISSING) -> VehicleConfigError:
-        got = "" if value is MISSING else f", got {_type_name(value)} {value!r}"
-        return VehicleConfigError(f"{self.source}: {key}: expected {expected}{got}")
-
-    def number(self, key: str, value: Any, meta: dict, integer: bool) -> float | int:
-        if isinstance(value, bool) or not isinstance(value, int if integer else int | float):
-            raise self.fail(key, "an integer" if integer else "a number", value)
-        if not integer and not math.isfinite(value):
-            raise self.fail(key, "a finite number", value)
-        bounds = [
-            ("min", ">=", lambda v, b: v >= b),
-            ("max", "<=", lambda v, b: v <= b),
-            ("ge", ">=", lambda v, b: v >= b),
-            ("le", "<=", lambda v, b: v <= b),
-            ("gt", ">", lambda v, b: v > b),
-            ("lt", "<", lambda v, b: v < b),
-        ]
-        for name, sym, ok in bounds:
-            if name in meta and not ok(value, meta[name]):
-                kind = "an integer" if integer else "a number"
-                raise self.fail(key, f"{kind} {sym} {meta[name]} ({meta['doc']})", value)
-        return int(value) if integer else float(value)
-
-    def value(self, key: str, value: Any, meta: dict) -> Any:
-        kind = meta["kind"]
-        if kind.endswith("?"):
-            kind = kind[:-1]
-        if kind == "bool":
-            if not isinstance(value, bool):
-                raise self.fail(key, "true or false", value)
-            out = value
-        elif kind in ("int", "float"):
-            out = self.number(key, value, meta, kind == "int")
-        elif kind in ("str", "path", "env"):
-            if not isinstance(value, str):
-                raise self.fail(key, f"a string ({meta['doc']})", value)
-            if kind == "path" and not value.strip():
-                raise self.fail(key, "a non-empty path", value)
-            if kind == "env" and not _ENV_NAME.match(value):
-                raise self.fail(key, "an environment variable name (letters, digits, _)", value)
-            out = value
-        elif kind == "floats":
-            if not isinstance(value, list) or any(
-                isinstance(v, bool) or not isinstance(v, int | float) for v in value
-            ):
-                raise self.fail(key, f"an array of numbers ({meta['doc']})", value)
-            if "lengths" in meta and len(value) not in meta["lengths"]:
-                lengths = " or ".join(str(n) for n in meta["lengths"])
-                raise self.fail(key, f"{lengths} numbers ({meta['doc']})", value)
-            out = tuple(float(v) for v in value)
-        elif kind == "matrix4":
-            out = self.matrix4(key, value)
-        elif kind == "table":
-            if not isinstance(value, dict):
-                raise self.fail(key, "a table", value)
-            out = value
-        else:  # pragma: no cover - a field declared with an unknown kind
-            raise AssertionError(kind)
-        if "choices" in meta and out not in meta["choices"]:
-            choices = ", ".join(repr(c) for c in meta["choices"])
-            raise self.fail(key, f"one of {choices}", value)
-        return out
-
-    def matrix4(self, key: str, value: Any) -> Matrix4:
-        rows_ok = isinstance(value, list) and len(value) == 4
-        if rows_ok:
-            for i, row in enumerate(value):
-                if not (isinstance(row, list) and len(row) == 4):
-                    rows_ok = False
-                    break
-                for j, v in enumerate(row):
-                    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                        raise self.fail(f"{key}[{i}][{j}]", "a finite number", v)
-        if not rows_ok:
-            raise self.fail(key, "a 4x4 array of numbers (rows of [R | t], last row [0, 0, 0, 1])", value)
-        m = tuple(tuple(float(v) for v in row) for row in value)
-        if m[3] != (0.0, 0.0, 0.0, 1.0):
-            raise self.fail(f"{key}[3]", "the last row [0, 0, 0, 1]", value[3])
-        r = [row[:3] for row in m[:3]]
-        rrt = [[sum(r[i][k] * r[j][k] for k in range(3)) for j in range(3)] for i in range(3)]
-        err = max(abs(rrt[i][j] - (1.0 if i == j else 0.0)) for i in range(3) for j in range(3))
-        det = (
-            r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
-            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
-            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
-        )
-        if err > 1e-3 or det < 0:
-            raise self.fail(key, f"a rotation in the upper-left 3x3 (orthonormal, det +1; off by {err:.2g})")
-        return m
-
-    def section(self, cls: type, table: Any, where: str) -> Any:
-        if not isinstance(table, dict):
-            raise self.fail(where, "a table", table)
-        known = {f.name: f for f in fields(cls)}
-        for k in table:
-            if f"{where}.{k}" in _SECRET_KEYS:
-                raise VehicleConfigError(
-                    f"{self.source}: {where}.{k}: secrets are never kept in the vehicle file; "
-                    f"{_SECRET_KEYS[f'{where}.{k}']}"
-                )
-            if k not in known:
-                raise VehicleConfigError(
-                    f"{self.source}: {where}.{k}: unknown key; expected one of {', '.join(sorted(known))}"
-                )
-        kwargs = {}
-        for name, value in table.items():
-            kwargs[name] = self.value(f"{where}.{name}", value, known[name].metadata)
-        return cls(**kwargs)
+_REFUSED = {k: f"secrets are never kept in the vehicle file; {hint}" for k, hint in _SECRETS.items()}
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<vehicle>") -> VehicleConfig:
     """Validate a parsed vehicle file; raises `VehicleConfigError` naming the file and the key."""
-    chk = _Checker(source)
-    top = {f.name for f in fields(VehicleConfig) if f.name != "source"}
-    for k in data:
-        if k not in top:
-            raise VehicleConfigError(f"{source}: {k}: unknown key; expected one of {', '.join(sorted(top))}")
-    kwargs: dict[str, Any] = {"source": source}
-    if "vehicle_id" in data:
-        vid = data["vehicle_id"]
-        if not isinstance(vid, str) or not _VEHICLE_ID.match(vid):
-            raise chk.fail("vehicle_id", "1 to 64 of A-Z a-z 0-9 _ -", vid)
-        kwargs["vehicle_id"] = vid
-    for name, cls in _SECTIONS.items():
-        if name in data:
-            kwargs[name] = chk.section(cls, data[name], name)
-    if "cameras" in data:
-        cams = data["cameras"]
-        if not isinstance(cams, dict):
-            raise chk.fail("cameras", "a table with rgb and d455 tables", cams)
-        for k in cams:
-            if k not in ("rgb", "d455"):
-                raise VehicleConfigError(f"{source}: cameras.{k}: unknown key; expected one of d455, rgb")
-        rgb = chk.section(RgbCameraSection, cams.get("rgb", {}), "cameras.rgb")
-        d455 = chk.section(D455Section, cams.get("d455", {}), "cameras.d455")
-        kwargs["cameras"] = CamerasSection(rgb, d455)
-    cfg = VehicleConfig(**kwargs)
-    _cross_checks(cfg, chk)
+    try:
+        cfg = replace(from_table(VehicleConfig, data, refused=_REFUSED), source=source)
+    except SettingsError as exc:
+        raise VehicleConfigError(f"{source}: {exc}") from None
+    _cross_checks(cfg)
     return cfg
 
 
-def _cross_checks(cfg: VehicleConfig, chk: _Checker) -> None:
+def _cross_checks(cfg: VehicleConfig) -> None:
     """What no single key can say: one camera source, sensors the chosen estimator needs, and so on."""
     src = cfg.source
+
+    def fail(key: str, what: str, value: Any) -> VehicleConfigError:
+        return VehicleConfigError(f"{src}: {expected(key, what, value)}")
+
     rgb = cfg.cameras.rgb
     given = [k for k in ("device", "pipeline", "video_file") if getattr(rgb, k) is not None]
     if rgb.enabled and len(given) > 1:
@@ -484,7 +356,7 @@ def _cross_checks(cfg: VehicleConfig, chk: _Checker) -> None:
     for axis, size in (("cx_px", rgb.width_px), ("cy_px", rgb.height_px)):
         v = getattr(rgb, axis)
         if v is not None and v >= size:
-            raise chk.fail(f"cameras.rgb.{axis}", f"a principal point inside the image (< {size} px)", v)
+            raise fail(f"cameras.rgb.{axis}", f"a principal point inside the image (< {size} px)", v)
     d455 = cfg.cameras.d455
     if cfg.imu.source == "realsense" and not d455.enabled:
         raise VehicleConfigError(
@@ -501,7 +373,7 @@ def _cross_checks(cfg: VehicleConfig, chk: _Checker) -> None:
             f"{src}: detector.enabled: expected false when cameras.rgb.enabled = false (it needs RGB frames)"
         )
     if cfg.recorder.floor_free_mb > cfg.recorder.min_free_mb:
-        raise chk.fail(
+        raise fail(
             "recorder.floor_free_mb",
             f"at most recorder.min_free_mb ({cfg.recorder.min_free_mb})",
             cfg.recorder.floor_free_mb,
@@ -514,22 +386,13 @@ def _cross_checks(cfg: VehicleConfig, chk: _Checker) -> None:
             )
     if (t.password_file or t.password_env) and t.username is None:
         raise VehicleConfigError(f"{src}: telemetry.username: expected a user name with a password")
-    from actors.telemetry.mqtt import parse_broker
-
     try:
         parse_broker(t.broker)
     except ValueError as exc:
         raise VehicleConfigError(f"{src}: telemetry.broker: {exc}") from None
     url = cfg.autopilot.url
     if url is not None and not re.match(r"^(serial:[^:]+(:\d+)?|udp:[^:]+:\d+|udpin:[^:]+:\d+)$", url):
-        raise chk.fail("autopilot.url", "serial:DEVICE[:BAUD], udp:HOST:PORT or udpin:HOST:PORT", url)
-    if cfg.estimator.vio:
-        from actors.estimator.actor import vio_config_from_dict
-
-        try:
-            vio_config_from_dict(cfg.estimator.vio, "estimator.vio")
-        except (TypeError, ValueError) as exc:
-            raise VehicleConfigError(f"{src}: {exc}") from None
+        raise fail("autopilot.url", "serial:DEVICE[:BAUD], udp:HOST:PORT or udpin:HOST:PORT", url)
 
 
 def load_vehicle_config(path: str | os.PathLike) -> VehicleConfig:
@@ -577,8 +440,3 @@ def read_secret(cfg: VehicleConfig, kind: str) -> str | None:
             )
         return value
     return None
-
-
-def field_docs(cls: type) -> dict[str, str]:
-    """Field name -> its doc (with the unit), for generated documentation and `--dry-run`."""
-    return {f.name: f.metadata.get("doc", "") for f in fields(cls)}

@@ -97,7 +97,26 @@ EYE = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
             "v.toml: imu.source: expected one of 'realsense', 'flight_controller', got a string 'gps'",
         ),
         ({"estimator": {"mode": "truth"}}, "v.toml: estimator.mode: expected one of 'vio', 'external'"),
-        ({"estimator": {"vio": {"max_clone": 3}}}, "v.toml: estimator.vio: unknown key 'max_clone'"),
+        (
+            {"estimator": {"vio": {"max_clone": 3}}},
+            "v.toml: estimator.vio.max_clone: unknown key; expected one of chi2_prob, init_s,",
+        ),
+        (
+            {"estimator": {"vio": {"tracker": {"max_features": 1.5}}}},
+            "v.toml: estimator.vio.tracker.max_features: expected an integer, got a number 1.5",
+        ),
+        (
+            {"estimator": {"vio": {"noise": {"gyro_noise_density": "low"}}}},
+            "v.toml: estimator.vio.noise.gyro_noise_density: expected a number, got a string 'low'",
+        ),
+        ({"controller": {"max_tilt_rad": 0.5}}, "v.toml: controller.max_tilt_rad: unknown key"),
+        ({"controller": {"max_tilt_deg": 95.0}}, "v.toml: controller.max_tilt_deg: expected a number < 90"),
+        (
+            {"controller": {"max_thrust_n": 0.5}},
+            "v.toml: controller: ControllerConfig.min_thrust_n/max_thrust_n: expected 0 <= min < max",
+        ),
+        ({"detector": {"threads": -1}}, "v.toml: detector.threads: expected an integer >= 0"),
+        ({"detector": {"model_path": " "}}, "v.toml: detector.model_path: expected a non-empty path"),
         ({"autopilot": {"baud": True}}, "v.toml: autopilot.baud: expected an integer, got a boolean True"),
         ({"autopilot": {"system_id": 300}}, "v.toml: autopilot.system_id: expected an integer <= 255"),
         (
@@ -168,3 +187,39 @@ def test_secrets_from_a_file_or_the_environment(tmp_path, monkeypatch):
     (tmp_path / "token").write_text("")
     with pytest.raises(VehicleConfigError, match="command_token_file: .* is empty"):
         read_secret(cfg, "command_token")
+
+
+def test_sections_are_the_actors_configs_with_the_files_keys_and_units():
+    """[planner], [controller], [detector] and [estimator.vio] validate into the actors' own dataclasses;
+    the file's tilt in degrees lands in the controller's radians, `threads` in the detector's field."""
+    import math
+
+    from actors.controller.geometric import ControllerConfig
+    from actors.detector.yolo import DetectorConfig
+    from actors.estimator.vio import VioConfig
+    from actors.planner.rappids import PlannerConfig
+
+    cfg = config_from_dict(
+        {
+            "planner": {"max_speed_mps": 3, "candidates_per_frame": 120},
+            "controller": {"max_tilt_deg": 25, "mass_kg": 1.5},
+            "detector": {"threads": 4, "conf_threshold": 0.3},
+            "estimator": {
+                "vio": {"max_clones": 9, "tracker": {"max_features": 90}, "zupt": {"enabled": False}}
+            },
+        },
+        "v.toml",
+    )
+    assert cfg.planner == PlannerConfig(max_speed_mps=3.0, candidates_per_frame=120)
+    assert isinstance(cfg.planner.max_speed_mps, float)
+    assert cfg.controller == ControllerConfig(max_tilt_rad=math.radians(25.0), mass_kg=1.5)
+    assert isinstance(cfg.detector, DetectorConfig) and cfg.detector.enabled
+    assert (cfg.detector.intra_op_threads, cfg.detector.conf_threshold) == (4, 0.3)
+    assert cfg.detector.model_path == "models/fruit.onnx" and cfg.detector.iou_threshold == 0.45
+    default = VioConfig()
+    assert cfg.estimator.vio.max_clones == 9 and cfg.estimator.vio.noise == default.noise
+    assert cfg.estimator.vio.tracker.max_features == 90 and not cfg.estimator.vio.zupt.enabled
+    assert cfg.estimator.vio.tracker.window_px == default.tracker.window_px
+    # the vehicle's own defaults where they differ from the actor's: two inference threads
+    assert config_from_dict({}).detector.intra_op_threads == 2
+    assert config_from_dict({}).controller == ControllerConfig()

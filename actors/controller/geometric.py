@@ -14,20 +14,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.config_schema import setting
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    mass_kg: float = 1.2
+    """The control law's parameters; those declared with `setting` are the vehicle file's `[controller]`
+    keys (the tilt limit there in degrees)."""
+
+    mass_kg: float = setting(1.2, "take-off mass", unit="kg", gt=0)
     gravity_mps2: float = 9.81
     pos_gain_per_s2: tuple[float, float, float] = (4.0, 4.0, 6.0)
     vel_gain_per_s: tuple[float, float, float] = (3.5, 3.5, 4.5)
     att_gain_per_s: tuple[float, float, float] = (7.0, 7.0, 2.5)  # roll, pitch, yaw
-    max_tilt_rad: float = math.radians(35.0)
+    max_tilt_rad: float = setting(
+        math.radians(35.0),
+        "tilt limit",
+        unit="degrees",
+        key="max_tilt_deg",  # a file gives it in degrees
+        from_file=math.radians,
+        gt=0,
+        lt=90,
+    )
     min_thrust_n: float = 1.0
-    max_thrust_n: float = 26.0
+    max_thrust_n: float = setting(26.0, "largest collective thrust asked for", unit="N", gt=0)
     max_body_rate_rps: tuple[float, float, float] = (4.0, 4.0, 1.5)
     max_pos_error_m: float = 1.5  # feedback saturates beyond this (a large error must not flip the vehicle)
-    rate_hz: float = 100.0
+    rate_hz: float = setting(100.0, "setpoint rate, 50 to 400", unit="Hz", ge=50, le=400)
 
     def __post_init__(self) -> None:
         if self.mass_kg <= 0:

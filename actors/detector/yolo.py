@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.config_schema import setting
+
 LAYOUT = "input images [1, 3, S, S] float32 (RGB / 255, S a multiple of the stride), output [1, 4 + nc, N]"
 
 
@@ -24,16 +26,19 @@ class ModelError(ValueError):
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """What the detector needs; thresholds are on the sigmoided class score (0..1)."""
+    """What the detector needs; thresholds are on the sigmoided class score (0..1). Fields declared with
+    `setting` are the vehicle file's `[detector]` keys."""
 
-    model_path: str | Path
-    conf_threshold: float = 0.25
-    iou_threshold: float = 0.45
+    model_path: str | Path = setting(
+        doc="the ONNX model (in a file: relative to the file's folder)", kind="path"
+    )
+    conf_threshold: float = setting(0.25, "class score threshold", unit="0..1", ge=0, le=1)
+    iou_threshold: float = setting(0.45, "NMS IoU threshold", unit="0..1", ge=0, le=1)
     classes: tuple[int, ...] | None = None  # keep only these class ids (None: all)
     max_detections: int = 300
     agnostic_nms: bool = False  # True: one NMS across classes
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
-    intra_op_threads: int = 0  # 0: onnxruntime's default
+    intra_op_threads: int = setting(0, "onnxruntime intra-op threads (0: its default)", key="threads", ge=0)
     # Input side to letterbox to (None: the model's `imgsz`). Small fruit are found better in an
     # upsampled frame; a size other than the model's needs a model exported with dynamic height/width.
     imgsz: int | None = None

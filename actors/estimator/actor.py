@@ -8,37 +8,15 @@
 from __future__ import annotations
 
 import time
-from dataclasses import fields
-from typing import Any
 
 import numpy as np
 
-from actors.estimator.features import TrackerConfig
-from actors.estimator.imu_state import ImuNoiseModel
 from actors.estimator.vio import Vio, VioConfig
-from actors.estimator.zupt import ZuptConfig
 from actors.messages import ImuSample, Odometry, StereoFrame
 from runtime import Actor, Input, Output, s_to_ns
+from runtime.config_schema import from_table
 
 MODES = ("vio", "external", "truth")
-
-
-def vio_config_from_dict(data: dict[str, Any], where: str) -> VioConfig:
-    """A VioConfig from a plain table, with nested `noise`, `tracker` and `zupt` tables."""
-    nested = {"noise": ImuNoiseModel, "tracker": TrackerConfig, "zupt": ZuptConfig}
-    known = {f.name for f in fields(VioConfig)}
-    kwargs = {}
-    for key, value in data.items():
-        if key not in known:
-            raise ValueError(f"{where}: unknown key {key!r}; expected some of {sorted(known)}")
-        if key in nested:
-            sub_known = {f.name for f in fields(nested[key])}
-            bad = sorted(set(value) - sub_known)
-            if bad:
-                raise ValueError(f"{where}.{key}: unknown key(s) {bad}; expected some of {sorted(sub_known)}")
-            value = nested[key](**value)
-        kwargs[key] = value
-    return VioConfig(**kwargs)
 
 
 class Estimator(Actor):
@@ -62,7 +40,7 @@ class Estimator(Actor):
             raise ValueError(f"actor {name}: mode must be one of {', '.join(MODES)}, got {mode!r}")
         self.mode = mode
         if isinstance(vio, dict):
-            vio = vio_config_from_dict(vio, f"actor {name}.vio")
+            vio = from_table(VioConfig, vio, f"actor {name}.vio")  # a graph file's table
         self.vio = Vio(vio, initial_position_m, initial_yaw_rad)
         self.period_ns = s_to_ns(1.0 / odometry_rate_hz)
         self._last_pub_ns: int | None = None

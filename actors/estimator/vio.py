@@ -8,7 +8,7 @@ frame is cloned (as OpenVINS does): identical poses add nothing but parallax-fre
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,23 +18,28 @@ from actors.estimator.msckf import Observation, StereoRig, UpdateStats, msckf_up
 from actors.estimator.zupt import RestDetector, ZuptConfig, zupt_update
 from actors.frames import quat_from_matrix
 from actors.messages import CameraIntrinsics
+from runtime.config_schema import setting
 
 
 @dataclass(frozen=True)
 class VioConfig:
-    max_clones: int = 11
-    pixel_sigma: float = 1.0
-    chi2_prob: float = 0.95
-    init_s: float = 0.5  # stationary IMU time used to level the filter
-    initial_position_sigma_m: float = 0.01
-    initial_yaw_sigma_rad: float = 0.01
-    initial_tilt_sigma_rad: float = 0.01
-    initial_velocity_sigma_mps: float = 0.02
-    initial_gyro_bias_sigma_rps: float = 0.002
-    initial_accel_bias_sigma_mps2: float = 0.05
-    noise: ImuNoiseModel = field(default_factory=ImuNoiseModel)
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    zupt: ZuptConfig = field(default_factory=ZuptConfig)
+    """The filter's parameters: the vehicle file's `[estimator.vio]` table and its nested tables."""
+
+    max_clones: int = setting(11, "camera poses kept in the sliding window", ge=1)
+    pixel_sigma: float = setting(1.0, "feature measurement noise", unit="pixels", gt=0)
+    chi2_prob: float = setting(0.95, "chi-square gate of a feature track's update", gt=0, lt=1)
+    init_s: float = setting(0.5, "stationary IMU time used to level the filter", unit="s", gt=0)
+    initial_position_sigma_m: float = setting(0.01, "initial position sigma", unit="m", ge=0)
+    initial_yaw_sigma_rad: float = setting(0.01, "initial yaw sigma", unit="rad", ge=0)
+    initial_tilt_sigma_rad: float = setting(0.01, "initial roll and pitch sigma", unit="rad", ge=0)
+    initial_velocity_sigma_mps: float = setting(0.02, "initial velocity sigma", unit="m/s", ge=0)
+    initial_gyro_bias_sigma_rps: float = setting(0.002, "initial gyro bias sigma", unit="rad/s", ge=0)
+    initial_accel_bias_sigma_mps2: float = setting(
+        0.05, "initial accelerometer bias sigma", unit="m/s^2", ge=0
+    )
+    noise: ImuNoiseModel = setting(default_factory=ImuNoiseModel, doc="the IMU's noise densities")
+    tracker: TrackerConfig = setting(default_factory=TrackerConfig, doc="the stereo feature tracker")
+    zupt: ZuptConfig = setting(default_factory=ZuptConfig, doc="zero-velocity updates at rest")
 
 
 @dataclass

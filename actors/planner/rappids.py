@@ -39,13 +39,18 @@ from actors.planner.primitives import (
     min_jerk,
 )
 from actors.planner.pyramids import PyramidSet, start_exit_time, surface_points, world_to_camera
+from runtime.config_schema import setting
 
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    vehicle_radius_m: float = 0.25
-    safety_margin_m: float = 0.1  # added to the radius for planning: room for tracking and estimate errors
-    candidates_per_frame: int = 300
+    """The planner's parameters; those declared with `setting` are the vehicle file's `[planner]` keys."""
+
+    vehicle_radius_m: float = setting(0.25, "radius of a sphere around the vehicle", unit="m", gt=0)
+    safety_margin_m: float = setting(
+        0.1, "added to the radius when planning: room for tracking and estimate errors", unit="m", ge=0
+    )
+    candidates_per_frame: int = setting(300, "candidate primitives per depth frame", ge=1)
     goal_depth_min_m: float = 1.5
     stuck_goal_depth_min_m: float = 0.6  # after a frame without a new trajectory: short side steps too
     goal_depth_max_m: float = 3.0
@@ -54,7 +59,7 @@ class PlannerConfig:
     bias_fraction: float = 0.6  # share of goals drawn around the look-ahead point's pixel
     bias_sigma_px: float = 14.0
     lookahead_m: float = 3.0
-    max_speed_mps: float = 2.0
+    max_speed_mps: float = setting(2.0, "speed limit of planned trajectories", unit="m/s", gt=0, le=15)
     limits: InputLimits = field(default_factory=InputLimits)
     height_weight_per_s_m2: float = 1.5  # cost per m^2 of height error (progress is in m/s)
     jerk_weight_s5_per_m2: float = 0.002  # cost per (m/s^3)^2 of mean squared jerk
