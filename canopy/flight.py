@@ -17,19 +17,10 @@ import numpy as np
 
 from actors.autopilot.protocol import AutopilotConfig
 from actors.flight.manager import ManagerConfig
-from actors.messages import (
-    DepthFrame,
-    Event,
-    FlightControllerState,
-    FruitTruth,
-    ImuSample,
-    Odometry,
-    RgbFrame,
-    Trajectory,
-)
+from actors.messages import Odometry
 from actors.mission import Mission
 from actors.planner.rappids import PlannerConfig
-from canopy.vehicle_graph import SensorPorts, VehicleSettings, add_vehicle
+from canopy.vehicle_graph import SensorPorts, VehicleSettings, add_recorder, add_vehicle
 from runtime import Actor, Graph, Input, SimClock, WallClock, derive_rng
 from runtime.bytelink import MemoryLink
 from sim.cameras import make_rig
@@ -136,25 +127,7 @@ def build_flight_graph(opts: FlightOptions, scene: Scene, clock) -> tuple[Graph,
             params,
         )
     )
-    renderer = Renderer(scene.orchard, seed=opts.seed)
-    default = SensorSuite()
-    suite = replace(
-        default,
-        rgb=default.rgb if opts.rgb else None,
-        stereo=default.stereo if opts.estimator == "vio" else None,
-    )
-    if opts.rgb and opts.rgb_from_mission:
-        suite = replace(suite, rgb=None)
-    sensors = sensor_actors(renderer, world.state_at, suite)
-    if opts.rgb and opts.rgb_from_mission:  # the rig the study chose
-        rate_hz = opts.rgb_rate_hz or default.rgb.rate_hz
-        for cam in mission.cameras:
-            stream = CameraStream(
-                cam.width, cam.height, cam.hfov_deg, rate_hz, np.asarray(cam.body_from_camera)
-            )
-            sensors[f"rgb_{cam.name}"] = RgbCameraActor(
-                f"rgb_{cam.name}", renderer, world.state_at, stream, suite.lighting
-            )
+    sensors = _rendered_sensors(opts, scene, world)
     for actor in sensors.values():
         graph.add(actor)
     ports = SensorPorts(
@@ -175,46 +148,57 @@ def build_flight_graph(opts: FlightOptions, scene: Scene, clock) -> tuple[Graph,
     graph.connect("estimator.odometry", "probe.odometry", policy="block", capacity=64)
     parts.update(world=world, probe=probe, sensors=sensors)
     if opts.record:
-        from actors.recorder.actor import Recorder, connect_recorder
-
-        streams = {
-            "odometry": Odometry,
-            "imu": ImuSample,
-            "depth": DepthFrame,
-            "trajectory": Trajectory,
-            "fc_state": FlightControllerState,
-            "events": Event,
-            "truth": Odometry,
-        }
-        sources = {
-            "odometry": "estimator.odometry",
-            "imu": ports.imu,
-            "depth": ports.depth,
-            "trajectory": "manager.trajectory",
-            "fc_state": "autopilot.state",
-            "events": "manager.events",
-            "truth": "world.truth",
-        }
-        if ports.rgb:
-            streams["rgb"], sources["rgb"] = RgbFrame, ports.rgb
-        for role, actor in sensors.items():  # each RGB camera, and its fruit truth (simulation only)
-            if isinstance(actor, RgbCameraActor):
-                if role != "rgb":
-                    streams[role], sources[role] = RgbFrame, f"{actor.name}.rgb"
-                streams[f"fruit_{role}"], sources[f"fruit_{role}"] = FruitTruth, f"{actor.name}.fruit"
-        sources = {k: v for k, v in sources.items() if v}
-        streams = {k: v for k, v in streams.items() if k in sources}
-        graph.add(
-            Recorder(
-                "recorder",
-                opts.record,
-                streams,
-                images="jpeg",
-                metadata={"mission": json.dumps(mission.to_dict())},
-            )
+        add_recorder(
+            graph,
+            opts.record,
+            _recorded_streams(ports, sensors),
+            images="jpeg",
+            metadata={"mission": json.dumps(mission.to_dict())},
         )
-        connect_recorder(graph, "recorder", sources)
     return graph, parts
+
+
+def _rendered_sensors(opts: FlightOptions, scene: Scene, world: World) -> dict[str, Actor]:
+    """The rendered sensors the options ask for, by role: the suite's, or one RGB camera per mission
+    camera (`rgb_<name>`) with `rgb_from_mission`."""
+    renderer = Renderer(scene.orchard, seed=opts.seed)
+    default = SensorSuite()
+    suite = replace(
+        default,
+        rgb=default.rgb if opts.rgb and not opts.rgb_from_mission else None,
+        stereo=default.stereo if opts.estimator == "vio" else None,
+    )
+    sensors = sensor_actors(renderer, world.state_at, suite)
+    if opts.rgb and opts.rgb_from_mission:  # the rig the study chose
+        rate_hz = opts.rgb_rate_hz or default.rgb.rate_hz
+        for cam in scene.mission.cameras:
+            stream = CameraStream(
+                cam.width, cam.height, cam.hfov_deg, rate_hz, np.asarray(cam.body_from_camera)
+            )
+            sensors[f"rgb_{cam.name}"] = RgbCameraActor(
+                f"rgb_{cam.name}", renderer, world.state_at, stream, suite.lighting
+            )
+    return sensors
+
+
+def _recorded_streams(ports: SensorPorts, sensors: dict[str, Actor]) -> dict[str, str | None]:
+    """What a simulated flight records (stream -> output; None: not in this flight), in this order."""
+    sources = {
+        "odometry": "estimator.odometry",
+        "imu": ports.imu,
+        "depth": ports.depth,
+        "trajectory": "manager.trajectory",
+        "fc_state": "autopilot.state",
+        "events": "manager.events",
+        "truth": "world.truth",
+        "rgb": ports.rgb,
+    }
+    for role, actor in sensors.items():  # each RGB camera, and its fruit truth (simulation only)
+        if isinstance(actor, RgbCameraActor):
+            if role != "rgb":
+                sources[role] = f"{actor.name}.rgb"
+            sources[f"fruit_{role}"] = f"{actor.name}.fruit"
+    return sources
 
 
 def _rmse(values) -> float | None:

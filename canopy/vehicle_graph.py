@@ -2,12 +2,16 @@
 
 What differs between the two is only where the sensor streams come from (rendered, or a D455 and
 a camera) and what the autopilot link talks to (the simulated flight controller over an in-memory
-link, or PX4 over a serial port); both are arguments here.
+link, or PX4 over a serial port); both are arguments here. The flight log is wired the same way in
+both (`add_recorder`); each names the streams it records.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +26,8 @@ from actors.flight.manager import ManagerConfig
 from actors.mission import Mission
 from actors.planner.actor import PlannerActor
 from actors.planner.rappids import PlannerConfig
-from runtime import Graph, RestartPolicy
+from actors.recorder.actor import Recorder, connect_recorder
+from runtime import Graph, GraphError, RestartPolicy
 from runtime.bytelink import ByteLink
 
 
@@ -118,3 +123,34 @@ def add_vehicle(
         "autopilot": autopilot,
         "manager": manager,
     }
+
+
+def add_recorder(
+    graph: Graph,
+    path: str | os.PathLike,
+    sources: Mapping[str, str | Sequence[str] | None],
+    capacity: Mapping[str, int] | None = None,
+    **options: Any,
+) -> Recorder:
+    """Add the recorder ("recorder") of `sources`: each stream (a recorder port) -> the output or outputs
+    ("actor.port", already in the graph) that feed it, or None (not recorded).
+
+    Each is connected with `block` (the log must not lose data), in the order given, with a queue of
+    64 unless `capacity` names the stream; a stream's message type is that of its first output.
+    `options` go to `Recorder` (chunking, images, disk guard, metadata).
+    """
+    feeds = {k: [v] if isinstance(v, str) else list(v) for k, v in sources.items() if v}
+    streams = {k: _output_type(graph, srcs[0]) for k, srcs in feeds.items()}
+    recorder = graph.add(Recorder("recorder", path, streams, **options))
+    for stream, srcs in feeds.items():
+        for src in srcs:
+            connect_recorder(graph, "recorder", {stream: src}, (capacity or {}).get(stream, 64))
+    return recorder
+
+
+def _output_type(graph: Graph, ref: str) -> type:
+    actor, _, port = ref.partition(".")
+    out = graph.actors[actor].outputs.get(port) if actor in graph.actors else None
+    if out is None:
+        raise GraphError(f"graph {graph.name}: no output {ref!r} to record")
+    return out.msg_type
