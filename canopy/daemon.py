@@ -27,8 +27,20 @@ from typing import Any
 
 import numpy as np
 
-from actors.messages import AutopilotRequest, CameraIntrinsics, Command, Event, FlightControllerState
+from actors.autopilot.protocol import AutopilotConfig
+from actors.autopilot.timesync import TimesyncAutopilotLink
+from actors.camera.actor import CameraActor
+from actors.camera.opencv_camera import CaptureSource
+from actors.detector.actor import DetectorActor
+from actors.messages import CameraIntrinsics
+from actors.mission import Mission, MissionError
+from actors.realsense.actor import D455Actor
+from actors.recorder.schemas import ImageOptions
+from actors.telemetry.actor import Telemetry, connect_telemetry
+from actors.telemetry.health import graph_health
+from actors.telemetry.mqtt import LinkConfig, parse_broker
 from canopy.vehicle_config import VehicleConfig, VehicleConfigError, read_secret
+from canopy.vehicle_graph import SensorPorts, VehicleSettings, add_recorder, add_vehicle
 from runtime import Graph, Policy, RestartPolicy, WallClock, s_to_ns
 
 CLEAN_STOPS = ("landed", "disarmed", "no_link", "not_flying")  # outcomes of a stop that exit 0
@@ -47,7 +59,8 @@ class DaemonGraph:
     manager: Any = None  # the FlightManagerActor (None in a calibration run)
 
 
-def _matrix(m) -> np.ndarray:
+def _pose_or_identity(m) -> np.ndarray:
+    """A mount from the file, or the identity until it is calibrated."""
     return np.asarray(m, float) if m is not None else np.eye(4)
 
 
@@ -92,8 +105,6 @@ def readiness(cfg: VehicleConfig, calibration_run: bool = False) -> list[str]:
 
 def load_mission(cfg: VehicleConfig):
     """The mission of `mission.file`, its start yaw checked against `estimator.initial_yaw_rad`."""
-    from actors.mission import Mission, MissionError
-
     path = cfg.resolve(cfg.mission.file)
     try:
         mission = Mission.load(path)
@@ -110,11 +121,8 @@ def load_mission(cfg: VehicleConfig):
     return mission
 
 
-def vehicle_settings(cfg: VehicleConfig):
+def vehicle_settings(cfg: VehicleConfig) -> VehicleSettings:
     """`VehicleSettings` for `add_vehicle`: the file's sections are the actors' configs."""
-    from actors.autopilot.protocol import AutopilotConfig
-    from canopy.vehicle_graph import VehicleSettings
-
     est = cfg.estimator
     return VehicleSettings(
         estimator_mode=est.mode,
@@ -137,17 +145,46 @@ def build_daemon_graph(
     without (a calibration run, or a file not ready to fly) only the sensors, the autopilot link,
     detector, recorder and telemetry are built, and nothing commands the vehicle.
     """
-    from actors.autopilot.protocol import AutopilotConfig
-    from actors.autopilot.timesync import TimesyncAutopilotLink
-    from actors.telemetry.actor import connect_telemetry
-
     g = Graph(f"daemon-{cfg.vehicle_id}")
     out = DaemonGraph(g, cfg, log_path=log_path)
-    rates = out.rates
     restart = RestartPolicy(kind="on_failure", max_restarts=5)
+    out.autopilot = autopilot_link(cfg, out.rates)
+    events = ["autopilot.events", *add_sensors(g, cfg, out.rates, restart)]
+    d455 = cfg.cameras.d455
+    imu = "autopilot.imu" if cfg.imu.source == "flight_controller" else ("d455.imu" if d455.enabled else None)
+    mission = load_mission(cfg) if fly and cfg.mission.file is not None else None
+    if mission is not None:
+        vio = cfg.estimator.mode == "vio"
+        ports = SensorPorts(
+            imu=imu if vio else None,
+            stereo="d455.stereo" if vio and d455.enabled else None,
+            depth="d455.depth" if d455.enabled else None,
+            rgb="rgb.frames" if cfg.cameras.rgb.enabled else None,
+        )
+        add_flying_part(out, mission, ports, restart)
+        events.append("manager.events")
+    else:
+        g.add(out.autopilot, restart)
+        what = "calibration run" if not fly else "no mission.file"
+        out.notes.append(f"{what}: no estimator, planner, controller or flight manager; nothing is commanded")
+    if cfg.detector.enabled:
+        det = cfg.detector
+        g.add(DetectorActor("detector", replace(det, model_path=cfg.resolve(det.model_path))), restart)
+        out.rates["detector"] = f"per RGB frame, {cfg.resolve(det.model_path).name}"
+        g.connect("rgb.frames", "detector.frames", Policy.DROP_OLDEST, 1)
+    if cfg.telemetry.enabled:
+        add_telemetry(out, events, restart)
+    if cfg.recorder.enabled:
+        add_flight_log(out, imu, events)
+    g.order()  # refuse a loop without a feedback edge now
+    return out
+
+
+def autopilot_link(cfg: VehicleConfig, rates: dict[str, str]) -> TimesyncAutopilotLink:
+    """The MAVLink link to PX4 over the file's URL, with TIMESYNC (and the FC's IMU if it is the source)."""
     ap = cfg.autopilot
     fc_imu = cfg.imu.source == "flight_controller"
-    autopilot = TimesyncAutopilotLink(
+    link = TimesyncAutopilotLink(
         "autopilot",
         AutopilotConfig(
             url=ap.link_url,
@@ -162,16 +199,17 @@ def build_daemon_graph(
         timesync_period_s=cfg.imu.timesync_period_s,
         imu_rate_hz=cfg.imu.fc_rate_hz if fc_imu else None,
     )
-    out.autopilot = autopilot
     rates["autopilot"] = f"{ap.link_url}; heartbeat 1 Hz, TIMESYNC every {cfg.imu.timesync_period_s:g} s" + (
         f", HIGHRES_IMU asked at {cfg.imu.fc_rate_hz:g} Hz" if fc_imu else ""
     )
-    events = ["autopilot.events"]
+    return link
 
+
+def add_sensors(g: Graph, cfg: VehicleConfig, rates: dict[str, str], restart: RestartPolicy) -> list[str]:
+    """The D455 and the RGB camera the file enables; returns their event outputs."""
+    events = []
     d455 = cfg.cameras.d455
     if d455.enabled:
-        from actors.realsense.actor import D455Actor
-
         g.add(
             D455Actor(
                 "d455",
@@ -183,8 +221,10 @@ def build_daemon_graph(
                 accel_rate_hz=d455.accel_rate_hz,
                 emitter=d455.emitter,
                 max_depth_m=d455.max_depth_m,
-                body_from_camera=_matrix(d455.body_from_camera),
-                camera_from_imu=None if d455.camera_from_imu is None else _matrix(d455.camera_from_imu),
+                body_from_camera=_pose_or_identity(d455.body_from_camera),
+                camera_from_imu=None
+                if d455.camera_from_imu is None
+                else np.asarray(d455.camera_from_imu, float),
             ),
             restart,
         )
@@ -193,12 +233,8 @@ def build_daemon_graph(
             f"IMU {d455.gyro_rate_hz} Hz (accel {d455.accel_rate_hz} Hz), emitter {d455.emitter}"
         )
         events.append("d455.events")
-
     rgb = cfg.cameras.rgb
     if rgb.enabled:
-        from actors.camera.actor import CameraActor
-        from actors.camera.opencv_camera import CaptureSource
-
         intr = rgb_intrinsics(cfg)
         if intr is None:  # a dry run of an uncalibrated file: nominal 90 degrees until calibrated
             intr = CameraIntrinsics.from_fov(rgb.width_px, rgb.height_px, 90.0)
@@ -209,143 +245,109 @@ def build_daemon_graph(
             source = CaptureSource(video_file=str(cfg.resolve(rgb.video_file)), **kw)
         else:
             source = CaptureSource(device=rgb.device if rgb.device is not None else 0, **kw)
-        g.add(
-            CameraActor("rgb", source, intr, _matrix(rgb.body_from_camera), time_offset_s=rgb.time_offset_s),
-            restart,
+        camera = CameraActor(
+            "rgb", source, intr, _pose_or_identity(rgb.body_from_camera), time_offset_s=rgb.time_offset_s
         )
+        g.add(camera, restart)
         rates["rgb"] = f"{rgb.rate_hz:g} Hz, {rgb.width_px}x{rgb.height_px}, {source.describe()}"
         events.append("rgb.events")
+    return events
 
-    imu_src = "autopilot.imu" if fc_imu else ("d455.imu" if d455.enabled else None)
-    mission = load_mission(cfg) if fly and cfg.mission.file is not None else None
-    if mission is not None:
-        from canopy.vehicle_graph import SensorPorts, add_vehicle
 
-        vio = cfg.estimator.mode == "vio"
-        ports = SensorPorts(
-            imu=imu_src if vio else None,
-            stereo="d455.stereo" if vio and d455.enabled else None,
-            depth="d455.depth" if d455.enabled else None,
-            rgb="rgb.frames" if rgb.enabled else None,
-        )
-        parts = add_vehicle(g, mission, ports, vehicle_settings(cfg), autopilot=autopilot, restart=restart)
-        out.manager = parts["manager"]
-        est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
-        rates["estimator"] = f"{est.mode}: odometry at {est.odometry_rate_hz:g} Hz"
-        rates["planner"] = (
-            f"per depth frame, {pc.candidates_per_frame} candidates, <= {pc.max_speed_mps:g} m/s"
-        )
-        rates["controller"] = f"{cc.rate_hz:g} Hz"
-        rates["manager"] = (
-            f"20 Hz, {len(mission.waypoints_m)} waypoints at {mission.height_m:g} m; "
-            "SIGINT/SIGTERM: land, or disarm on the ground"
-        )
-        events.append("manager.events")
-        if not d455.enabled:
-            out.notes.append(
-                "no D455: no depth for the planner (in the mission its timeout lands the vehicle)"
-            )
-    else:
-        g.add(autopilot, restart)
-        what = "calibration run" if not fly else "no mission.file"
-        out.notes.append(f"{what}: no estimator, planner, controller or flight manager; nothing is commanded")
+def add_flying_part(out: DaemonGraph, mission, ports: SensorPorts, restart: RestartPolicy) -> None:
+    """Estimator, planner, controller and flight manager on the daemon's autopilot link."""
+    cfg = out.config
+    parts = add_vehicle(
+        out.graph, mission, ports, vehicle_settings(cfg), autopilot=out.autopilot, restart=restart
+    )
+    out.manager = parts["manager"]
+    est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
+    out.rates["estimator"] = f"{est.mode}: odometry at {est.odometry_rate_hz:g} Hz"
+    out.rates["planner"] = (
+        f"per depth frame, {pc.candidates_per_frame} candidates, <= {pc.max_speed_mps:g} m/s"
+    )
+    out.rates["controller"] = f"{cc.rate_hz:g} Hz"
+    out.rates["manager"] = (
+        f"20 Hz, {len(mission.waypoints_m)} waypoints at {mission.height_m:g} m; "
+        "SIGINT/SIGTERM: land, or disarm on the ground"
+    )
+    if ports.depth is None:
+        out.notes.append("no D455: no depth for the planner (in the mission its timeout lands the vehicle)")
 
-    if cfg.detector.enabled:
-        from actors.detector.actor import DetectorActor
 
-        det = cfg.detector
-        g.add(DetectorActor("detector", replace(det, model_path=cfg.resolve(det.model_path))), restart)
-        rates["detector"] = f"per RGB frame, {cfg.resolve(det.model_path).name}"
-        g.connect("rgb.frames", "detector.frames", Policy.DROP_OLDEST, 1)
+def add_telemetry(out: DaemonGraph, events: list[str], restart: RestartPolicy) -> None:
+    """MQTT to the ground station: state, events and health out; validated commands to the manager."""
+    g, cfg, t = out.graph, out.config, out.config.telemetry
+    host, port = parse_broker(t.broker)
+    secrets = {}
+    for kind in ("password", "command_token"):
+        try:
+            secrets[kind] = read_secret(cfg, kind)
+        except VehicleConfigError:
+            secrets[kind] = None  # a dry run reports it through readiness()
+    link = LinkConfig(
+        host=host,
+        port=port,
+        username=t.username,
+        password=secrets["password"] if t.username is not None else None,
+        tls=t.tls,
+        tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
+        tls_insecure=t.tls_insecure,
+    )
+    telemetry = Telemetry(
+        "telemetry",
+        cfg.vehicle_id,
+        link,
+        command_token=secrets["command_token"] or "",
+        state_hz=t.state_hz,
+        health=lambda: graph_health(g),
+    )
+    g.add(telemetry, restart)
+    out.rates["telemetry"] = f"MQTT {host}:{port}, state {t.state_hz:g} Hz, health 1 Hz"
+    flying = out.manager is not None
+    connect_telemetry(
+        g,
+        "telemetry",
+        odometry="estimator.odometry" if flying else None,
+        fc_state="autopilot.state",
+        events=list(events),
+    )
+    if flying:  # validated commands close a loop (the manager's events): feedback
+        g.connect("telemetry.command", "manager.command", Policy.BLOCK, 8, feedback=True)
 
-    if cfg.telemetry.enabled:
-        from actors.telemetry.actor import Telemetry
-        from actors.telemetry.health import graph_health
-        from actors.telemetry.mqtt import LinkConfig, parse_broker
 
-        t = cfg.telemetry
-        host, port = parse_broker(t.broker)
-        secrets = {}
-        for kind in ("password", "command_token"):
-            try:
-                secrets[kind] = read_secret(cfg, kind)
-            except VehicleConfigError:
-                secrets[kind] = None  # a dry run reports it through readiness()
-        g.add(
-            Telemetry(
-                "telemetry",
-                cfg.vehicle_id,
-                LinkConfig(
-                    host=host,
-                    port=port,
-                    username=t.username,
-                    password=secrets["password"] if t.username is not None else None,
-                    tls=t.tls,
-                    tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
-                    tls_insecure=t.tls_insecure,
-                ),
-                command_token=secrets["command_token"] or "",
-                state_hz=t.state_hz,
-                health=lambda: graph_health(g),
-            ),
-            restart,
-        )
-        rates["telemetry"] = f"MQTT {host}:{port}, state {t.state_hz:g} Hz, health 1 Hz"
-        connect_telemetry(
-            g,
-            "telemetry",
-            odometry="estimator.odometry" if out.manager is not None else None,
-            fc_state="autopilot.state",
-            events=list(events),
-        )
-        if out.manager is not None:  # validated commands close a loop (the manager's events): feedback
-            g.connect("telemetry.command", "manager.command", Policy.BLOCK, 8, feedback=True)
-
-    if cfg.recorder.enabled:
-        from actors.messages import Attitude, Detections, ImuSample, Odometry, RgbFrame, Trajectory
-        from actors.recorder.actor import Recorder, connect_recorder
-        from actors.recorder.schemas import ImageOptions
-
-        r = cfg.recorder
-        streams: dict[str, type] = {"fc_state": FlightControllerState, "attitude": Attitude, "events": Event}
-        sources = {"fc_state": "autopilot.state", "attitude": "autopilot.attitude"}
-        if imu_src is not None:
-            streams["imu"], sources["imu"] = ImuSample, imu_src
-        if out.manager is not None:
-            streams["odometry"], sources["odometry"] = Odometry, "estimator.odometry"
-            streams["autopilot_request"], sources["autopilot_request"] = AutopilotRequest, "manager.request"
-            streams["trajectory"], sources["trajectory"] = Trajectory, "manager.trajectory"
-        if rgb.enabled:
-            streams["rgb"] = RgbFrame
-        if cfg.detector.enabled:
-            streams["detections"], sources["detections"] = Detections, "detector.detections"
-        if cfg.telemetry.enabled:
-            streams["commands"], sources["commands"] = Command, "telemetry.command"
-        path = log_path or Path(cfg.resolve(r.log_dir)) / f"{cfg.vehicle_id}.mcap"
-        out.log_path = path
-        g.add(
-            Recorder(
-                "recorder",
-                path,
-                streams,
-                chunk_s=r.chunk_s,
-                images=ImageOptions(r.image_encoding, r.jpeg_quality),
-                min_free_bytes=int(r.min_free_mb * 1e6),
-                floor_free_bytes=int(r.floor_free_mb * 1e6),
-                metadata={"vehicle_id": cfg.vehicle_id, "vehicle_file": cfg.source},
-            )
-        )
-        rates["recorder"] = f"MCAP {path}, images {r.image_encoding}, chunks of <= {r.chunk_s:g} s"
-        connect_recorder(g, "recorder", sources)
-        if rgb.enabled:  # images are large: a short queue (back-pressure, never loss)
-            g.connect("rgb.frames", "recorder.rgb", Policy.BLOCK, 8)
-        for src in events:
-            g.connect(src, "recorder.events", Policy.BLOCK, 64)
-        if cfg.telemetry.enabled:
-            g.connect("telemetry.events_out", "recorder.events", Policy.BLOCK, 64)
-            g.connect("recorder.events_out", "telemetry.events", Policy.DROP_OLDEST, 256, feedback=True)
-    g.order()  # refuse a loop without a feedback edge now
-    return out
+def add_flight_log(out: DaemonGraph, imu: str | None, events: list[str]) -> None:
+    """The recorder of every stream the graph has, and telemetry's events both ways."""
+    g, cfg, r = out.graph, out.config, out.config.recorder
+    flying, telemetry = out.manager is not None, cfg.telemetry.enabled
+    sources = {
+        "fc_state": "autopilot.state",
+        "attitude": "autopilot.attitude",
+        "imu": imu,
+        "odometry": "estimator.odometry" if flying else None,
+        "autopilot_request": "manager.request" if flying else None,
+        "trajectory": "manager.trajectory" if flying else None,
+        "detections": "detector.detections" if cfg.detector.enabled else None,
+        "commands": "telemetry.command" if telemetry else None,
+        "rgb": "rgb.frames" if cfg.cameras.rgb.enabled else None,
+        "events": [*events, "telemetry.events_out"] if telemetry else events,
+    }
+    path = out.log_path or Path(cfg.resolve(r.log_dir)) / f"{cfg.vehicle_id}.mcap"
+    out.log_path = path
+    add_recorder(
+        g,
+        path,
+        sources,
+        capacity={"rgb": 8},  # images are large: a short queue (back-pressure, never loss)
+        chunk_s=r.chunk_s,
+        images=ImageOptions(r.image_encoding, r.jpeg_quality),
+        min_free_bytes=int(r.min_free_mb * 1e6),
+        floor_free_bytes=int(r.floor_free_mb * 1e6),
+        metadata={"vehicle_id": cfg.vehicle_id, "vehicle_file": cfg.source},
+    )
+    out.rates["recorder"] = f"MCAP {path}, images {r.image_encoding}, chunks of <= {r.chunk_s:g} s"
+    if telemetry:
+        g.connect("recorder.events_out", "telemetry.events", Policy.DROP_OLDEST, 256, feedback=True)
 
 
 def describe(dg: DaemonGraph) -> str:

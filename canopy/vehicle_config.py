@@ -117,9 +117,7 @@ class RgbCameraSection:
     width_px: int = setting(1280, "image width", unit="pixels", ge=16)
     height_px: int = setting(720, "image height", unit="pixels", ge=16)
     rate_hz: float = setting(15.0, "frames published per second", unit="Hz", gt=0, le=120)
-    time_offset_s: float = setting(
-        0.0, "added to each frame's arrival time; calibrate measures it", unit="s"
-    )
+    time_offset_s: float = setting(0.0, "added to each frame's arrival time; calibrate measures it", unit="s")
     fx_px: float | None = setting(None, "focal length along x (pixels), from calibration", gt=0)
     fy_px: float | None = setting(None, "focal length along y (pixels), from calibration", gt=0)
     cx_px: float | None = setting(None, "principal point x (pixels), from calibration", ge=0)
@@ -258,9 +256,7 @@ class MissionSection:
 
 @dataclass(frozen=True)
 class DaemonSection:
-    land_timeout_s: float = setting(
-        90.0, "on stop, wait this long for landed and disarmed", unit="s", gt=0
-    )
+    land_timeout_s: float = setting(90.0, "on stop, wait this long for landed and disarmed", unit="s", gt=0)
     disarm_timeout_s: float = setting(
         5.0, "on stop on the ground, wait this long for disarmed", unit="s", gt=0
     )
