@@ -4,7 +4,8 @@
 RGB camera through OpenCV, or the flight controller's IMU mapped to our clock by TIMESYNC), the
 autopilot link over the configured serial URL, then the vehicle part (estimator, planner, controller,
 flight manager) from `canopy.vehicle_graph.add_vehicle`, the same builder the simulated flight uses;
-then detector, recorder and telemetry. Operator commands from telemetry go to the flight manager.
+then detector, telemetry and the recorder (`canopy.vehicle_graph.add_recorder`, as in the simulated
+flight). Operator commands from telemetry go to the flight manager.
 
 On SIGINT / SIGTERM, `land_and_stop` asks the flight manager to land (`request_land`: airborne it
 lands, on the ground it disarms) and waits for it to report "landed" (the flight controller disarmed)
@@ -103,7 +104,7 @@ def readiness(cfg: VehicleConfig, calibration_run: bool = False) -> list[str]:
     return problems
 
 
-def load_mission(cfg: VehicleConfig):
+def load_mission(cfg: VehicleConfig) -> Mission:
     """The mission of `mission.file`, its start yaw checked against `estimator.initial_yaw_rad`."""
     path = cfg.resolve(cfg.mission.file)
     try:
@@ -161,7 +162,7 @@ def build_daemon_graph(
             depth="d455.depth" if d455.enabled else None,
             rgb="rgb.frames" if cfg.cameras.rgb.enabled else None,
         )
-        add_flying_part(out, mission, ports, restart)
+        add_vehicle_part(out, mission, ports, restart)
         events.append("manager.events")
     else:
         g.add(out.autopilot, restart)
@@ -254,7 +255,7 @@ def add_sensors(g: Graph, cfg: VehicleConfig, rates: dict[str, str], restart: Re
     return events
 
 
-def add_flying_part(out: DaemonGraph, mission, ports: SensorPorts, restart: RestartPolicy) -> None:
+def add_vehicle_part(out: DaemonGraph, mission: Mission, ports: SensorPorts, restart: RestartPolicy) -> None:
     """Estimator, planner, controller and flight manager on the daemon's autopilot link."""
     cfg = out.config
     parts = add_vehicle(
