@@ -15,6 +15,7 @@ A periodic actor sets `rate_hz` and implements `tick()`, reading inputs without 
 
 from __future__ import annotations
 
+import math
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -108,8 +109,9 @@ class Actor:
     def __init__(self, name: str, rate_hz: float | None = None) -> None:
         self.name = name
         if rate_hz is not None:
-            if rate_hz <= 0:
-                raise ValueError(f"actor {name}: rate_hz must be positive, got {rate_hz}")
+            # a period under 1 ns would never let the clock advance
+            if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1e9):
+                raise ValueError(f"actor {name}: rate_hz must be a finite number in (0, 1e9], got {rate_hz}")
             self.rate_hz = float(rate_hz)
         self.clock: Clock | None = None
         self.rng: np.random.Generator | None = None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -101,9 +102,11 @@ class Graph:
                 f"graph {self.name}: cannot connect {src} ({out.msg_type.__name__}) "
                 f"to {dst} ({inp.msg_type.__name__}): the message types differ"
             )
-        conn = Connection(
-            src, dst, Policy.parse(policy, f"connection {src} -> {dst}"), int(capacity), feedback
-        )
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise GraphError(f"connection {src} -> {dst}: capacity must be an integer >= 1, got {capacity!r}")
+        if not isinstance(feedback, bool):
+            raise GraphError(f"connection {src} -> {dst}: feedback must be true or false, got {feedback!r}")
+        conn = Connection(src, dst, Policy.parse(policy, f"connection {src} -> {dst}"), capacity, feedback)
         for other in self.connections:
             if other.dst == dst and (other.policy, other.capacity) != (conn.policy, conn.capacity):
                 raise GraphError(
@@ -115,7 +118,9 @@ class Graph:
     def watch(self, port: str, deadline_s: float, failsafe: bool = True) -> None:
         """Flag the stream into input `port` when it is older than `deadline_s` (a fault by default)."""
         self._port(port, "input")
-        self.watches.append(_Watch(port, deadline_s, failsafe))
+        if not (isinstance(deadline_s, (int, float)) and math.isfinite(deadline_s) and deadline_s > 0):
+            raise GraphError(f"watch {port}: deadline_s must be a finite number > 0, got {deadline_s!r}")
+        self.watches.append(_Watch(port, float(deadline_s), bool(failsafe)))
 
     def on_failsafe(self, hook: FailsafeHook) -> None:
         self.failsafe_hooks.append(hook)

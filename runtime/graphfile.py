@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import math
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -48,19 +50,31 @@ def _check_keys(table: dict[str, Any], allowed: set[str], where: str) -> None:
         raise GraphError(f"{where}: unknown key(s) {extra}; expected some of {sorted(allowed)}")
 
 
-def _require(table: dict[str, Any], key: str, kind: type, where: str) -> Any:
+def _require(table: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
     if key not in table:
         raise GraphError(f"{where}: missing key {key!r}")
     value = table[key]
     if not isinstance(value, kind):
-        raise GraphError(f"{where}.{key}: expected {kind.__name__}, got {type(value).__name__} {value!r}")
+        expected = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+        raise GraphError(f"{where}.{key}: expected {expected}, got {type(value).__name__} {value!r}")
     return value
+
+
+# Packages a graph file may name actors from; checked before any import, since importing a module runs
+# its code.
+ACTOR_PACKAGES = ("actors", "sim")
+_MODULE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
 def import_actor_class(path: str, where: str) -> type[Actor]:
     module_name, _, cls_name = path.partition(":")
-    if not module_name or not cls_name:
+    if not _MODULE_NAME.fullmatch(module_name) or not cls_name.isidentifier():
         raise GraphError(f"{where}.type: expected 'package.module:ClassName', got {path!r}")
+    if module_name.split(".")[0] not in ACTOR_PACKAGES:
+        raise GraphError(
+            f"{where}.type: {path!r} is outside the actor packages; expected a module under "
+            f"{' or '.join(ACTOR_PACKAGES)}"
+        )
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
@@ -101,24 +115,38 @@ def graph_from_dict(data: dict[str, Any], source: str = "<graph>") -> Graph:
     for i, table in enumerate(data.get("connection", [])):
         where = f"{source}: connection[{i}]"
         _check_keys(table, _CONN_KEYS, where)
+        capacity = table.get("capacity", 8)
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise GraphError(f"{where}.capacity: expected an integer >= 1, got {capacity!r}")
+        feedback = table.get("feedback", False)
+        if not isinstance(feedback, bool):
+            raise GraphError(f"{where}.feedback: expected true or false, got {feedback!r}")
+        policy = table.get("policy", "drop_oldest")
+        if not isinstance(policy, str):
+            raise GraphError(f"{where}.policy: expected a string, got {policy!r}")
         try:
             graph.connect(
                 _require(table, "from", str, where),
                 _require(table, "to", str, where),
-                policy=table.get("policy", "drop_oldest"),
-                capacity=int(table.get("capacity", 8)),
-                feedback=bool(table.get("feedback", False)),
+                policy=policy,
+                capacity=capacity,
+                feedback=feedback,
             )
         except ValueError as exc:
             raise GraphError(f"{where}: {exc}") from None
     for i, table in enumerate(data.get("watch", [])):
         where = f"{source}: watch[{i}]"
         _check_keys(table, _WATCH_KEYS, where)
-        graph.watch(
-            _require(table, "port", str, where),
-            float(_require(table, "deadline_s", (int, float), where)),
-            bool(table.get("failsafe", True)),
-        )
+        deadline = _require(table, "deadline_s", (int, float), where)
+        if isinstance(deadline, bool) or not (math.isfinite(deadline) and deadline > 0):
+            raise GraphError(f"{where}.deadline_s: expected a finite number of seconds > 0, got {deadline!r}")
+        failsafe = table.get("failsafe", True)
+        if not isinstance(failsafe, bool):
+            raise GraphError(f"{where}.failsafe: expected true or false, got {failsafe!r}")
+        try:
+            graph.watch(_require(table, "port", str, where), float(deadline), failsafe)
+        except ValueError as exc:
+            raise GraphError(f"{where}: {exc}") from None
     graph.order()  # refuse loops without a feedback connection now, not at run time
     return graph
 
@@ -127,9 +155,13 @@ def load_graph(path: str | Path) -> tuple[Graph, dict[str, Any]]:
     """Read a graph file; returns the graph and the raw table (for `seed` and other settings)."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise GraphError(f"graph file {path} does not exist") from None
+    except UnicodeDecodeError as exc:
+        raise GraphError(f"graph file {path}: not UTF-8 text (byte offset {exc.start})") from None
+    except OSError as exc:
+        raise GraphError(f"graph file {path}: cannot read it: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise GraphError(f"graph file {path}: not valid TOML: {exc}") from None
     return graph_from_dict(data, str(path)), data

@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import signal
 from pathlib import Path
 
-from canopy.errors import UsageError
+from canopy.errors import UsageError, check_output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -60,10 +61,14 @@ def main_check(args: argparse.Namespace) -> int:
 def main_run(args: argparse.Namespace) -> int:
     from runtime import SimClock, WallClock
 
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"--duration must be a finite number of seconds > 0, got {args.duration}")
+    if args.json is not None:
+        check_output_file(args.json, "--json")
     graph, data = _load(args.file)
-    seed = args.seed if args.seed is not None else int(data.get("seed", 0))
-    if args.duration <= 0:
-        raise UsageError(f"--duration must be positive, got {args.duration}")
+    seed = args.seed if args.seed is not None else data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise UsageError(f"{args.file}: seed: expected an integer, got {seed!r}")
     clock = WallClock() if args.wall else SimClock()
 
     async def go():
@@ -106,4 +111,8 @@ def main_run(args: argparse.Namespace) -> int:
             )
         )
     print(f"trace_digest={result.trace_digest}")
+    failed = sorted(n for n, h in result.health.items() if h.status == "failed")
+    if failed:
+        print(f"failed: {', '.join(failed)}")
+        return 1
     return 0
