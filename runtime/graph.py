@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -102,11 +103,11 @@ class Graph:
                 f"graph {self.name}: cannot connect {src} ({out.msg_type.__name__}) "
                 f"to {dst} ({inp.msg_type.__name__}): the message types differ"
             )
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+        if isinstance(capacity, bool) or not isinstance(capacity, numbers.Integral) or capacity < 1:
             raise GraphError(f"connection {src} -> {dst}: capacity must be an integer >= 1, got {capacity!r}")
         if not isinstance(feedback, bool):
             raise GraphError(f"connection {src} -> {dst}: feedback must be true or false, got {feedback!r}")
-        conn = Connection(src, dst, Policy.parse(policy, f"connection {src} -> {dst}"), capacity, feedback)
+        conn = Connection(src, dst, Policy.parse(policy, f"connection {src} -> {dst}"), int(capacity), feedback)
         for other in self.connections:
             if other.dst == dst and (other.policy, other.capacity) != (conn.policy, conn.capacity):
                 raise GraphError(
