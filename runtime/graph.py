@@ -107,7 +107,8 @@ class Graph:
             raise GraphError(f"connection {src} -> {dst}: capacity must be an integer >= 1, got {capacity!r}")
         if not isinstance(feedback, bool):
             raise GraphError(f"connection {src} -> {dst}: feedback must be true or false, got {feedback!r}")
-        conn = Connection(src, dst, Policy.parse(policy, f"connection {src} -> {dst}"), int(capacity), feedback)
+        parsed = Policy.parse(policy, f"connection {src} -> {dst}")
+        conn = Connection(src, dst, parsed, int(capacity), feedback)
         for other in self.connections:
             if other.dst == dst and (other.policy, other.capacity) != (conn.policy, conn.capacity):
                 raise GraphError(
