@@ -77,12 +77,21 @@ class StereoFrame:
 
 @dataclass(frozen=True, slots=True)
 class FruitTruth:
-    """Simulation only: fruit visible in one RGB frame (>= 25% of its pixels), for datasets and scores."""
+    """Simulation only: the fruit in one RGB frame, for datasets, the ideal detector and scores.
+
+    `fruit_ids` and `boxes_xyxy` are the fruit with at least 25% of their disc visible. The `visible_*`
+    arrays cover every fruit with any visible pixel (None in logs written before they existed): the
+    share of its disc that shows, its whole disc's diameter in pixels and its range from the camera.
+    """
 
     stamp_ns: int
     camera: str
     fruit_ids: np.ndarray  # (N,) int
     boxes_xyxy: np.ndarray  # (N, 4) float, pixels of the visible part
+    visible_ids: np.ndarray | None = None  # (M,) int
+    visible_share: np.ndarray | None = None  # (M,) 0..1
+    disc_px: np.ndarray | None = None  # (M,) pixels across
+    range_m: np.ndarray | None = None  # (M,) camera centre to fruit centre
 
 
 # --------------------------------------------------------------------------- state and control

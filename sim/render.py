@@ -93,6 +93,22 @@ class RgbRender:
     boxes_xyxy: np.ndarray  # (N, 4) float64, box of the visible pixels
     visible_fraction: np.ndarray  # (N,)
     fruit_index_image: np.ndarray = field(repr=False, default=None)  # (H, W) index into fruit arrays or -1
+    visible: FruitVisibility | None = None  # every fruit with any pixel showing, whatever its share
+
+
+@dataclass
+class FruitVisibility:
+    """Every fruit with at least one pixel in an image: how much of it shows, and how big and far it is."""
+
+    fruit_ids: np.ndarray  # (M,) int64
+    boxes_xyxy: np.ndarray  # (M, 4) float64, box of the visible pixels
+    share: np.ndarray  # (M,) visible pixels over the pixels of its whole disc (in or out of the frame)
+    disc_px: np.ndarray  # (M,) diameter of its whole disc in the image, pixels
+    range_m: np.ndarray  # (M,) camera centre to fruit centre
+
+    @classmethod
+    def empty(cls) -> FruitVisibility:
+        return cls(np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros(0))
 
 
 def translation(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> np.ndarray:
@@ -420,8 +436,11 @@ class Renderer:
         rad, prim = self._shade(world_from_camera, intr, lighting, lighting.shadows)
         image = self._finish(rad.reshape(intr.height, intr.width, 3), lighting, rng)
         fruit_img = self.fruit_index_image(prim.reshape(intr.height, intr.width))
-        ids, boxes, frac = self.fruit_truth(world_from_camera, intr, fruit_img, min_visible)
-        return RgbRender(image, ids, boxes, frac, fruit_img)
+        vis = self.fruit_visibility(world_from_camera, intr, fruit_img)
+        keep = vis.share >= min_visible
+        return RgbRender(
+            image, vis.fruit_ids[keep], vis.boxes_xyxy[keep], vis.share[keep], fruit_img, vis
+        )
 
     def fruit_index_image(self, prim: np.ndarray) -> np.ndarray:
         """Per pixel, the index into the fruit arrays of the fruit it shows, or -1 (from face ids)."""
@@ -437,9 +456,17 @@ class Renderer:
         fruit_img: np.ndarray,
         min_visible: float = 0.25,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Fruit ids, boxes of their visible pixels, and visible fractions of those above `min_visible`.
+        """Fruit ids, boxes of their visible pixels, and visible fractions of those above `min_visible`."""
+        vis = self.fruit_visibility(world_from_camera, intr, fruit_img)
+        keep = vis.share >= min_visible
+        return vis.fruit_ids[keep], vis.boxes_xyxy[keep], vis.share[keep]
 
-        The fraction compares the fruit's pixels in the id buffer with the pixels whose rays meet its
+    def fruit_visibility(
+        self, world_from_camera: np.ndarray, intr: CameraIntrinsics, fruit_img: np.ndarray
+    ) -> FruitVisibility:
+        """Every fruit with at least one pixel in `fruit_img`: its visible share, box, disc and range.
+
+        The share compares the fruit's pixels in the id buffer with the pixels whose rays meet its
         bounding sphere with nothing in front (counted analytically over the whole projection, also the
         part outside the frame), so a fruit half cut by the frame edge shows 50%.
         """
@@ -447,7 +474,7 @@ class Renderer:
         flat = fruit_img.ravel()
         on = np.flatnonzero(flat >= 0)
         if not len(on):
-            return np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0)
+            return FruitVisibility.empty()
         fi = flat[on]
         cand, counts = np.unique(fi, return_counts=True)
         u, v = on % w, on // w
@@ -459,15 +486,19 @@ class Renderer:
         y1 = np.minimum.reduceat(v[order], starts)
         y2 = np.maximum.reduceat(v[order], starts) + 1
         pose = np.asarray(world_from_camera, dtype=np.float64)
-        c_cam = (self._fruit_center[cand] - pose[:3, 3]) @ pose[:3, :3]
+        rel = self._fruit_center[cand] - pose[:3, 3]
+        c_cam = rel @ pose[:3, :3]
         full = np.array(
             [_disc_pixels(c, r, intr) for c, r in zip(c_cam, self._fruit_radius[cand])], dtype=np.float64
         )
-        frac = counts / np.maximum(full, 1.0)
-        frac = np.minimum(frac, 1.0)
-        keep = frac >= min_visible
-        boxes = np.stack([x1, y1, x2, y2], axis=1).astype(np.float64)[keep]
-        return self._fruit_id[cand[keep]], boxes, frac[keep]
+        share = np.minimum(counts / np.maximum(full, 1.0), 1.0)
+        return FruitVisibility(
+            self._fruit_id[cand],
+            np.stack([x1, y1, x2, y2], axis=1).astype(np.float64),
+            share,
+            2.0 * np.sqrt(full / np.pi),  # the diameter of a round disc of the same area
+            np.linalg.norm(rel, axis=1),
+        )
 
     def render_depth(
         self,

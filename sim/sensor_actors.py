@@ -101,7 +101,9 @@ class RgbCameraActor(_Camera):
         t, pose, seed = self._pose_and_seed()
         out = await self.clock.run_blocking(self._render, pose, seed)
         await self.rgb.send(RgbFrame(t, self.name, out.image, self.intrinsics, self.body_from_camera))
-        await self.fruit.send(FruitTruth(t, self.name, out.fruit_ids, out.boxes_xyxy))
+        v = out.visible
+        seen = (v.fruit_ids, v.share, v.disc_px, v.range_m)
+        await self.fruit.send(FruitTruth(t, self.name, out.fruit_ids, out.boxes_xyxy, *seen))
 
 
 class DepthCameraActor(_Camera):

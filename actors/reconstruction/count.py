@@ -87,6 +87,9 @@ class CountResult:
     timings_s: dict[str, float]
     camera_centres: np.ndarray  # (F, 3) for plots
     stats: dict = field(default_factory=dict)
+    # what the stages saw, per (camera, stamp), for tracing errors in simulation
+    detections: dict[tuple[str, int], Detections] | None = None
+    tracks: dict[tuple[str, int], Tracks] | None = None
 
     def summary(self) -> dict:
         return {
@@ -315,6 +318,8 @@ def count_flight(
         timings_s=timings,
         camera_centres=centres,
         stats=stats,
+        detections=detections,
+        tracks=tracks,
     )
 
 

@@ -10,7 +10,11 @@ A flight directory::
                         "trees":    [{"id", "trunk_m": [x, y], "row", "index"}]}
     detections.json    optional: [{"stamp_ns", "camera", "boxes": [[x1, y1, x2, y2, score, class_id]]}]
     truth.json         simulation only, never read by counting: {"fruit": [{"id", "center_m", "radius_m",
-                        "tree"}], "frames": [{"stamp_ns", "camera", "fruit_ids": [...]}]}
+                        "tree"}], "frames": [{"stamp_ns", "camera", "fruit_ids": [...],
+                        "boxes_xyxy": [[x1, y1, x2, y2]], "visible_ids", "visible_share", "disc_px",
+                        "range_m"}], "odometry": [{"stamp_ns", "position_m"}]}
+                       (fruit_ids and their boxes: fruit >= 25% visible; the visible_* lists: every fruit
+                       with a visible pixel; older files hold fruit_ids only, and no odometry)
 
 Intrinsics follow OpenCV (pixel centres at integers); boxes are continuous pixels. Lengths in metres,
 world frame x along the rows, y across, z up; body FLU; camera OpenCV axes.
@@ -26,7 +30,7 @@ import numpy as np
 
 from actors.messages import CameraIntrinsics, Detections, FruitTruth, Odometry, RgbFrame
 from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeRef
-from actors.reconstruction.score import FruitTable
+from actors.reconstruction.score import FlightTruth, FruitTable
 
 SCHEMA = "canopy.flight/1"
 
@@ -243,34 +247,102 @@ def save_flight_dir(
     return root
 
 
-def truth_to_dict(table: FruitTable, frame_truth: list[FruitTruth]) -> dict:
-    return {
+def truth_to_dict(
+    table: FruitTable, frame_truth: list[FruitTruth], odometry: list[Odometry] | None = None
+) -> dict:
+    """truth.json's content: the fruit table, each frame's FruitTruth and, if given, the true poses."""
+    frames = []
+    for ft in frame_truth:
+        entry: dict[str, Any] = {
+            "stamp_ns": int(ft.stamp_ns),
+            "camera": ft.camera,
+            "fruit_ids": np.asarray(ft.fruit_ids).tolist(),
+            "boxes_xyxy": np.asarray(ft.boxes_xyxy, dtype=np.float64).reshape(-1, 4).tolist(),
+        }
+        for name in _VISIBLE_FIELDS:
+            value = getattr(ft, name)
+            if value is not None:
+                entry[name] = np.asarray(value).tolist()
+        frames.append(entry)
+    out: dict[str, Any] = {
         "fruit": [
             {"id": int(i), "center_m": np.asarray(c).tolist(), "radius_m": float(r), "tree": int(t)}
             for i, c, r, t in zip(table.fruit_id, table.center_m, table.radius_m, table.tree_id)
         ],
-        "frames": [
-            {
-                "stamp_ns": int(ft.stamp_ns),
-                "camera": ft.camera,
-                "fruit_ids": np.asarray(ft.fruit_ids).tolist(),
-            }
-            for ft in frame_truth
-        ],
+        "frames": frames,
     }
+    if odometry is not None:
+        out["odometry"] = [
+            {"stamp_ns": int(o.stamp_ns), "position_m": np.asarray(o.position_m, dtype=np.float64).tolist()}
+            for o in odometry
+        ]
+    return out
+
+
+_VISIBLE_FIELDS = ("visible_ids", "visible_share", "disc_px", "range_m")
+_VISIBLE_DTYPES = {"visible_ids": np.int64}
 
 
 def load_truth(path: str | Path) -> tuple[FruitTable, list[np.ndarray]] | None:
-    """Simulation truth of a flight directory (truth.json), or None when there is none."""
+    """Simulation truth of a flight directory (truth.json): the fruit table and each frame's fruit ids
+    (those >= 25% visible), or None when there is none."""
+    got = load_flight_truth(path)
+    return None if got is None else (got.table, [np.asarray(f.fruit_ids) for f in got.frames])
+
+
+def load_flight_truth(path: str | Path) -> FlightTruth | None:
+    """All of truth.json (a flight directory's, or the file itself), or None when there is none."""
     p = Path(path) / "truth.json" if Path(path).is_dir() else Path(path)
     if not p.is_file():
         return None
-    d = json.loads(p.read_text())
-    fruit = _get(d, "fruit", str(p))
+    where = str(p)
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise FlightFormatError(f"{where}: not JSON ({exc})") from None
+    fruit = _get(d, "fruit", where)
     table = FruitTable(
         np.array([f["id"] for f in fruit], dtype=np.int64),
         np.array([f["center_m"] for f in fruit], dtype=np.float64).reshape(-1, 3),
         np.array([f["radius_m"] for f in fruit], dtype=np.float64),
         np.array([f["tree"] for f in fruit], dtype=np.int64),
     )
-    return table, [np.array(f["fruit_ids"], dtype=np.int64) for f in _get(d, "frames", str(p))]
+    frames = []
+    for i, f in enumerate(_get(d, "frames", where)):
+        w = f"{where}: frames[{i}]"
+        ids = np.array(_get(f, "fruit_ids", w), dtype=np.int64)
+        boxes = np.array(f.get("boxes_xyxy", []), dtype=np.float64).reshape(-1, 4)
+        if "boxes_xyxy" not in f:  # an older file: ids without boxes
+            boxes = np.full((len(ids), 4), np.nan)
+        vis = {
+            k: (np.array(f[k], dtype=_VISIBLE_DTYPES.get(k, np.float64)) if k in f else None)
+            for k in _VISIBLE_FIELDS
+        }
+        lengths = {len(v) for v in vis.values() if v is not None}
+        if len(boxes) != len(ids) or len(lengths) > 1:
+            raise FlightFormatError(f"{w}: fruit_ids and boxes_xyxy, or the visible_* lists, differ in size")
+        frames.append(FruitTruth(int(_get(f, "stamp_ns", w)), str(_get(f, "camera", w)), ids, boxes, **vis))
+    odometry = None
+    if "odometry" in d:
+        odometry = []
+        for i, o in enumerate(d["odometry"]):
+            w = f"{where}: odometry[{i}]"
+            pos = np.array(_get(o, "position_m", w), dtype=np.float64)
+            if pos.shape != (3,):
+                raise FlightFormatError(f"{w}.position_m: expected [x, y, z]")
+            stamp, still = int(_get(o, "stamp_ns", w)), np.zeros(3)
+            odometry.append(Odometry(stamp, pos, np.array([1.0, 0, 0, 0]), still, still, source="truth"))
+    return FlightTruth(table, frames, odometry)
+
+
+def load_log_truth(path: str | Path) -> tuple[list[FruitTruth], list[Odometry]]:
+    """The simulator's FruitTruth messages and true poses (the `/truth` topic) from an MCAP flight log."""
+    from actors.recorder.reader import read_log
+
+    frames, odometry = [], []
+    for topic, msg in read_log(path):
+        if isinstance(msg, FruitTruth):
+            frames.append(msg)
+        elif isinstance(msg, Odometry) and topic == "/truth":
+            odometry.append(msg)
+    return frames, odometry
