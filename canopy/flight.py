@@ -29,6 +29,7 @@ from actors.messages import (
 )
 from actors.mission import Mission
 from actors.planner.rappids import PlannerConfig
+from actors.reconstruction.align import ate_aligned_rmse_m
 from canopy.vehicle_graph import SensorPorts, VehicleSettings, add_vehicle
 from runtime import Actor, Graph, Input, SimClock, WallClock, derive_rng
 from runtime.bytelink import MemoryLink
@@ -229,6 +230,7 @@ def summarize(opts: FlightOptions, scene: Scene, parts: dict, result, wall_s: fl
     mission_end = next((t for t, p in phases if p == "landing"), None)
     complete = manager.mission_complete
     err = np.array([e[1:] for e in probe.errors]) if probe.errors else np.zeros((0, 3))
+    est = np.array([p[1:] for p in probe.positions]).reshape(-1, 3)
     stamps = np.array([e[0] for e in probe.errors], dtype=np.int64)
     takeoff = next((t for t, p in phases if p == "takeoff"), None)
     airborne = (stamps >= (takeoff or 0)) & (stamps <= (mission_end or np.iinfo(np.int64).max))
@@ -249,6 +251,7 @@ def summarize(opts: FlightOptions, scene: Scene, parts: dict, result, wall_s: fl
         "min_clearance_m": None if not np.isfinite(world.min_clearance_m) else float(world.min_clearance_m),
         "distance_m": float(world.distance_m),
         "ate_rmse_m": _rmse(np.linalg.norm(err, axis=1)) if len(err) else None,
+        "ate_aligned_rmse_m": ate_aligned_rmse_m(est, est - err),  # after the yaw + offset fit
         "ate_max_m": float(np.max(np.linalg.norm(err, axis=1))) if len(err) else None,
         "ate_airborne_rmse_m": _rmse(np.linalg.norm(err[airborne], axis=1)) if airborne.any() else None,
         "duration_s": duration,
