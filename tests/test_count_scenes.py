@@ -19,7 +19,7 @@ from sim.cameras import make_rig
 from sim.orchard import PART_FRUIT, Orchard
 from sim.orchard_gen import build_orchard
 from sim.paths import body_poses
-from sim.render import Renderer
+from sim.render import FruitVisibility, Renderer
 
 
 @dataclass
@@ -85,12 +85,15 @@ def fly(
         wc = pose @ cam.body_from_camera
         if render_images:
             out = renderer.render_rgb(wc, intr, rng=rng)
-            ids, boxes, image = out.fruit_ids, out.boxes_xyxy, out.image
+            ids, boxes, image, vis = out.fruit_ids, out.boxes_xyxy, out.image, out.visible
             frames.append(FrameRef(stamp, cam.name, lambda image=image: image, f"{k:06d}"))
         else:
-            ids, boxes = truth_only(renderer, wc, intr)
+            vis = truth_only(renderer, wc, intr)
+            keep = vis.share >= 0.25
+            ids, boxes = vis.fruit_ids[keep], vis.boxes_xyxy[keep]
             frames.append(FrameRef(stamp, cam.name, None, f"{k:06d}"))
-        truth.append(FruitTruth(stamp, cam.name, ids, boxes))
+        seen = (vis.fruit_ids, vis.share, vis.disc_px, vis.range_m)
+        truth.append(FruitTruth(stamp, cam.name, ids, boxes, *seen))
         dets[(cam.name, stamp)] = Detections(
             stamp,
             cam.name,
@@ -109,15 +112,14 @@ def fly(
     return SimFlight(flight, table, truth, orchard)
 
 
-def truth_only(renderer: Renderer, wc: np.ndarray, intr) -> tuple[np.ndarray, np.ndarray]:
-    """FruitTruth without shading: primary rays, the fruit-id buffer, the 25% rule."""
+def truth_only(renderer: Renderer, wc: np.ndarray, intr) -> FruitVisibility:
+    """Fruit truth without shading: primary rays, the fruit-id buffer, every fruit showing a pixel."""
     hits = renderer.cast(wc, intr)
     if "prim" in inspect.signature(renderer.fruit_index_image).parameters:
         fruit_img = renderer.fruit_index_image(hits.prim.reshape(hits.shape))
     else:
         fruit_img = renderer.fruit_index_image(hits)
-    ids, boxes, _ = renderer.fruit_truth(wc, intr, fruit_img)
-    return ids, boxes
+    return renderer.fruit_visibility(wc, intr, fruit_img)
 
 
 def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z_m: float = 1.4) -> Orchard:
