@@ -302,3 +302,20 @@ def test_without_a_trace_misses_are_unknown_and_the_result_is_json():
     s = score_flight(np.zeros((0, 3)), np.zeros(0), _levels_frames({100: MUST, 101: MUST}), table, 5.0)
     assert s["errors"]["missed_must"]["unknown"] == 2 and s["world"]["recall"] == 0.0
     json.dumps(s)
+
+
+def test_a_drifted_map_misses_in_the_world_frame_and_not_after_alignment():
+    centres = np.c_[np.arange(10) * 0.6, np.full(10, 0.5), np.full(10, 1.5)]
+    table = table_of(centres)
+    frames = _levels_frames({100 + k: MUST for k in range(10)})
+    true_xyz = np.c_[np.linspace(0, 6, 40), np.zeros(40), np.full(40, 1.5)]
+    drift = YawAlignment(0.05, np.array([0.3, -0.2, 0.0]))  # what VIO might do over a row
+    stamps = np.arange(40) * 10
+    s = score_flight(
+        drift.apply(centres), np.zeros(10), frames, table, 5.0,
+        _odom(stamps, drift.apply(true_xyz)), _odom(stamps, true_xyz),
+    )  # fmt: skip
+    assert s["world"]["recall"] == 0.0 and s["world"]["errors"]["unmatched_estimates"]["nothing_near"] == 10
+    assert s["aligned"]["precision"] == 1.0 and s["aligned"]["recall"] == 1.0
+    assert s["aligned"]["yaw_deg"] == pytest.approx(-np.degrees(0.05), abs=1e-9)
+    assert s["world"]["ate_rmse_m"] > 0.3 and s["aligned"]["ate_rmse_m"] < 1e-9

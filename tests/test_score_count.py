@@ -39,7 +39,7 @@ def test_an_exact_count_scores_clean(small_flight):
     result, s = _score(sim, sim.flight)
     assert result.count == 12
     assert s["must"] <= 12 <= s["must"] + s["either_way"] and s["fruit_on_trees"] == 12
-    assert s["world"] == {**s["world"], "precision": 1.0, "recall": 1.0}
+    assert s["world"]["precision"] == 1.0 and s["world"]["recall"] == 1.0
     assert s["aligned"]["precision"] == 1.0 and s["aligned"]["recall"] == 1.0
     assert abs(s["aligned"]["yaw_deg"]) < 1e-9 and s["aligned"]["ate_rmse_m"] < 1e-9  # true poses
     assert s["trees"] == 1 and s["trees_in_band"] == 1

@@ -414,7 +414,8 @@ def score_flight(
         pairs = len(src)
         if pairs:
             alignment = fit_yaw_alignment(src, dst)
-    world, _, _ = _frame_score(est_xyz, est_tree, table, level, frames, trace, gate_radii)
+    world, world_errors, _ = _frame_score(est_xyz, est_tree, table, level, frames, trace, gate_radii)
+    world["errors"] = {k: world_errors[k] for k in ("missed_must", "unmatched_estimates", "wrong_tree")}
     aligned_xyz = alignment.apply(est_xyz)
     aligned, errors, match = _frame_score(aligned_xyz, est_tree, table, level, frames, trace, gate_radii)
     if pairs:
