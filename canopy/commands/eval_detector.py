@@ -1,7 +1,8 @@
 """`canopy eval-detector --data DATA.yaml --model FILE`: precision, recall, mAP@0.5, mAP@0.5:0.95 (COCO).
 
 Runs the ONNX model through the same code as `canopy detect` (onnxruntime, no torch) on a split of a
-YOLO dataset; COCO metrics from pycocotools; writes a precision-recall plot PNG.
+YOLO dataset; COCO metrics from pycocotools, recall at ByteTrack's high threshold (0.3) and figures
+by box size; writes a precision-recall plot PNG.
 """
 
 from __future__ import annotations
@@ -14,11 +15,15 @@ from canopy.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from canopy.train.metrics import SIZE_BANDS, SIZE_RULE
+
     p = sub.add_parser(
         "eval-detector",
         help="precision, recall and COCO mAP of an ONNX detector on a YOLO dataset",
         description="Evaluate a YOLOv8-layout ONNX model on one split of a YOLO dataset (data.yaml); "
-        "COCO metrics by pycocotools; a precision-recall plot PNG beside the JSON.",
+        "COCO metrics by pycocotools; recall at score 0.3 (ByteTrack's high threshold); precision, "
+        f"recall (at --conf) and AP50 by box size ({', '.join(SIZE_BANDS)} px; {SIZE_RULE}); "
+        "a precision-recall plot PNG beside the JSON.",
     )
     p.add_argument("--data", type=Path, required=True, metavar="DATA.yaml")
     p.add_argument(
@@ -59,8 +64,16 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"{Path(model).name} on {args.split} ({m['n_images']} images, {m['n_gt']} boxes): "
         f"precision {m['precision']:.3f} recall {m['recall']:.3f} (conf >= {args.conf}), "
+        f"recall {m['recall_at_0.3']:.3f} at 0.3, "
         f"mAP@0.5 {m['map50']:.3f}, mAP@0.5:0.95 {m['map50_95']:.3f}; PR plot {plot}"
     )
+    for band, b in m["by_size"].items():
+        if band != "rule" and b["n_gt"]:
+            print(
+                f"  boxes {band} px: {b['n_gt']} true, {b['n_det']} found; precision "
+                f"{_fmt(b['precision'])} recall {_fmt(b['recall'])} (recall {_fmt(b['recall_at_0.3'])} "
+                f"at 0.3), AP50 {_fmt(b['ap50'])}"
+            )
     if args.json:
         out = {
             "model": str(model),
@@ -73,3 +86,7 @@ def main(args: argparse.Namespace) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))
     return 0
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
