@@ -10,13 +10,14 @@ it chooses no checkpoint, input size or threshold. Validation photos are drawn f
     python -m canopy.train.split ../shared/data/applebbch81 --val-photos 8 --out runs/apple_split \
         --exclude-test models/fruit.json
     python -m canopy.train.split ../shared/data/applebbch81 --test-only models/fruit.json \
-        --out runs/apple_test
+        --out runs/apple_test --subset tests/data/applebbch81
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from collections import defaultdict
 from pathlib import Path
 
@@ -120,6 +121,26 @@ def write_test_split(root: Path, out: Path, photos: list[str], names: dict[int, 
     return _yaml(out, {"test": "test.txt"}, names)
 
 
+def copy_test_subset(root: Path, out: Path, photos: list[str]) -> list[Path]:
+    """Copy the middle crop (by sorted name) of each test photo and its label into out/images, out/labels.
+
+    The repository's tests run on this subset (tests/data/applebbch81), so they need no data beside it;
+    the files are copied byte for byte, labels with their images."""
+    by_prefix = {i.split("/")[-1]: v for i, v in _groups(Path(root)).items()}
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "labels").mkdir(exist_ok=True)
+    copied = []
+    for p in photos:
+        crop = by_prefix[p][len(by_prefix[p]) // 2]
+        shutil.copy(crop, out / "images" / crop.name)
+        label = Path(root) / "labels" / f"{crop.stem}.txt"
+        if label.is_file():  # a crop without apples has no label file
+            shutil.copy(label, out / "labels" / label.name)
+        copied.append(out / "images" / crop.name)
+    return copied
+
+
 def recorded_test_photos(info_json: Path) -> list[str]:
     """The fixed test photo prefixes recorded in a model's json (models/fruit.json)."""
     info = json.loads(Path(info_json).read_text())
@@ -141,10 +162,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--test-only", type=Path, metavar="MODEL.json", help="write only the test split recorded here"
     )
+    ap.add_argument(
+        "--subset", type=Path, metavar="DIR", help="with --test-only: also copy one crop per test photo here"
+    )
     a = ap.parse_args(argv)
     try:
         if a.test_only:
-            print(write_test_split(a.root, a.out, recorded_test_photos(a.test_only)))
+            photos = recorded_test_photos(a.test_only)
+            print(write_test_split(a.root, a.out, photos))
+            if a.subset:
+                print(f"{len(copy_test_subset(a.root, a.subset, photos))} crops -> {a.subset}")
         else:
             exclude = tuple(recorded_test_photos(a.exclude_test)) if a.exclude_test else ()
             print(write_split(a.root, a.out, a.val_photos, a.seed, exclude=exclude))
