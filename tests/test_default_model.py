@@ -1,7 +1,8 @@
 """The shipped default model (models/fruit.*): YOLOv8 layout, honest metadata, and it finds real apples.
 
 Recall is checked with a brute-force greedy matching at IoU 0.5 written here, independent of the
-pycocotools path the eval command uses, on crops of photos the model's metadata says it never saw.
+pycocotools path the eval command uses, on the crops of test photos shipped in tests/data (photos the
+model's metadata says it never saw).
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnxruntime as ort
+from apple_subset import SUBSET, crops
 
 from actors.detector.yolo import DetectorConfig, YoloDetector
-from canopy.train.data import APPLE_DATA
+from canopy.train.split import draw_test_photos
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "fruit.onnx"
@@ -30,11 +32,12 @@ def _meta() -> dict:
     )
 
 
+def _info() -> dict:
+    return json.loads((REPO / "models" / "fruit.json").read_text())
+
+
 def _held_out() -> list[str]:
-    return [
-        p.split("/")[-1]
-        for p in json.loads((REPO / "models" / "fruit.json").read_text())["split"]["val_photos"]
-    ]
+    return [p.split("/")[-1] for p in _info()["split"]["val_photos"]]
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -72,6 +75,50 @@ def test_held_out_photos_are_not_in_training():
     assert "CC BY 4.0" in info["attribution"] and "AppleBBCH81" in info["attribution"]
 
 
+def test_the_test_split_is_drawn_as_recorded_and_never_seen():
+    """20 prefixes drawn with seed 0 from the recorded pool; none trained on or used for validation,
+    and every crop shipped for tests comes from one of them."""
+    ts = _info()["test_split"]
+    assert len(ts["drawn_from"]) == 70 and ts["seed"] == 0 and ts["n_photos"] == 20
+    assert draw_test_photos(ts["drawn_from"], ts["n_photos"], ts["seed"]) == ts["test_photos"]
+    test = set(ts["test_photos"])
+    assert len(test) == 20 and test <= set(ts["drawn_from"])
+    seen = {t.split("/")[-1] for t in ast.literal_eval(_meta()["trained_on"])} | set(_held_out())
+    assert not test & seen and ts["in_this_model_training_or_validation"] == []
+    assert {p.name[:8] for p in crops()} == test
+    assert (SUBSET / "LICENSE").is_file() and "CC BY 4.0" in (SUBSET / "README.md").read_text()
+
+
+def test_fruit_json_holds_no_absolute_path():
+    """It records commands and paths relative to the repository, not the training machine's."""
+
+    def strings(v):
+        if isinstance(v, str):
+            yield v
+        elif isinstance(v, dict):
+            for k, x in v.items():
+                yield k
+                yield from strings(x)
+        elif isinstance(v, list):
+            for x in v:
+                yield from strings(x)
+
+    text = list(strings(_info()))
+    absolute = [s for s in text for w in s.split() if w.startswith(("/", "~")) or w[1:3] == ":\\"]
+    assert not absolute, absolute
+    val, test = _info()["metrics"]["real_val"], _info()["metrics"]["real_test"]
+    assert val["data"] != test["data"] and "recall_at_0.3" in test and "by_size" in test
+
+
+def test_release_records_paths_relative_to_the_repository(monkeypatch):
+    from canopy.train.release import portable
+
+    assert portable(REPO / "models" / "fruit.pt") == "models/fruit.pt"
+    assert portable(REPO.parent / "shared" / "data") == "../shared/data"
+    monkeypatch.chdir(REPO / "models")  # a relative path is taken from where the command ran
+    assert portable("fruit.pt") == "models/fruit.pt"
+
+
 def _greedy_matches(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray) -> int:
     """Ground-truth boxes found at IoU >= 0.5, best score first, each matched once."""
     if not len(boxes) or not len(gt):
@@ -91,17 +138,19 @@ def _xyxy(rows: np.ndarray, w: int, h: int) -> np.ndarray:
 
 
 def test_finds_real_apples_on_held_out_photos():
+    """One crop of each test photo (tests/data/applebbch81)."""
     det = YoloDetector(DetectorConfig(MODEL, conf_threshold=0.25))
     found = total = n_pred = 0
-    for photo in _held_out():
-        for img_path in sorted((APPLE_DATA / "images").glob(f"{photo}_*.jpg"))[::4]:
-            rows = np.loadtxt(APPLE_DATA / "labels" / f"{img_path.stem}.txt", ndmin=2)
-            rgb = cv2.cvtColor(cv2.imread(str(img_path)), cv2.COLOR_BGR2RGB)
-            gt = _xyxy(rows, rgb.shape[1], rgb.shape[0])
-            boxes, scores, _ = det.detect(rgb)
-            n_pred += len(boxes)
-            total += len(gt)
-            found += _greedy_matches(boxes, scores, gt)
+    for img_path in crops():
+        label = SUBSET / "labels" / f"{img_path.stem}.txt"
+        rows = np.loadtxt(label, ndmin=2) if label.is_file() else np.zeros((0, 5))
+        rgb = cv2.cvtColor(cv2.imread(str(img_path)), cv2.COLOR_BGR2RGB)
+        gt = _xyxy(rows, rgb.shape[1], rgb.shape[0])
+        boxes, scores, _ = det.detect(rgb)
+        n_pred += len(boxes)
+        total += len(gt)
+        found += _greedy_matches(boxes, scores, gt)
+    print(f"real test crops: recall {found / total:.3f} precision {found / max(n_pred, 1):.3f} on {total}")
     assert total > 100
     recall = found / total
     precision = found / max(n_pred, 1)

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from apple_subset import copy_crops, crops
 
 from canopy.cli import main as cli
-from canopy.train.data import APPLE_DATA
 from canopy.train.metrics import ImageResult, evaluate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,21 +69,18 @@ def test_misses_and_false_positives():
 
 
 def test_eval_detector_cli_on_real_apples(tmp_path):
-    """The shipped model on a few held-out crops through the CLI; JSON and PR plot written."""
-    split = json.loads((REPO / "models" / "fruit.json").read_text())["split"]
-    photo = split["val_photos"][0].split("/")[-1]
-    root = tmp_path / "apples"
-    (root / "images").mkdir(parents=True)
-    (root / "labels").mkdir()
-    for p in sorted((APPLE_DATA / "images").glob(f"{photo}_*.jpg"))[:4]:
-        shutil.copy(p, root / "images")
-        shutil.copy(APPLE_DATA / "labels" / f"{p.stem}.txt", root / "labels")
-    (root / "data.yaml").write_text("path: .\ntrain: images\nval: images\nnames: {0: fruit}\n")
+    """The shipped model on a few test-photo crops (shipped in tests/data) through the CLI; JSON and PR
+    plot written, with recall at 0.3 and the size bands."""
+    root = copy_crops(tmp_path / "apples", crops()[:4])
+    (root / "data.yaml").write_text("path: .\ntest: images\nnames: {0: fruit}\n")
     out = tmp_path / "eval.json"
-    assert cli(["eval-detector", "--data", str(root / "data.yaml"), "--json", str(out)]) == 0
+    data = str(root / "data.yaml")
+    assert cli(["eval-detector", "--data", data, "--split", "test", "--json", str(out)]) == 0
     m = json.loads(out.read_text())
     assert m["n_images"] == 4 and m["n_gt"] > 0
     assert 0.5 < m["map50"] <= 1.0 and m["map50_95"] < m["map50"]
+    assert 0 < m["recall_at_0.3"] <= m["recall"] + 1e-9  # 0.3 is above the default --conf 0.25
+    assert sum(m["by_size"][b]["n_gt"] for b in ("<16", "16-32", ">32")) == m["n_gt"]
     assert Path(m["pr_plot"]).is_file() and Path(m["pr_plot"]).stat().st_size > 10_000
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import ast
-import shutil
 from pathlib import Path
 
 import cv2
@@ -11,9 +10,10 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from apple_subset import copy_crops, crops
 
 from canopy.cli import main as cli
-from canopy.train.data import APPLE_DATA, Augment, DataError, YoloDataset, load_spec, photo_id
+from canopy.train.data import Augment, DataError, YoloDataset, load_spec, photo_id
 from canopy.train.loss import LossWeights, assign, box_iou_pairwise, ciou
 from canopy.train.model import Detector, ModelConfig, anchor_points, build
 
@@ -143,13 +143,8 @@ def test_photo_id_groups_crops_of_one_photo():
 
 
 def _apple_subset(root: Path, n: int) -> Path:
-    imgs = sorted((APPLE_DATA / "images").glob("DSC_1048_*.jpg"))[:n]
-    assert imgs, f"no apple crops under {APPLE_DATA}"
-    (root / "images").mkdir(parents=True)
-    (root / "labels").mkdir()
-    for p in imgs:
-        shutil.copy(p, root / "images" / p.name)
-        shutil.copy(APPLE_DATA / "labels" / f"{p.stem}.txt", root / "labels" / f"{p.stem}.txt")
+    """n of the real crops shipped for tests (tests/data/applebbch81)."""
+    copy_crops(root, crops()[:n])
     (root / "data.yaml").write_text(f"path: {root}\ntrain: images\nval: images\nnames:\n  0: fruit\n")
     return root / "data.yaml"
 
@@ -225,7 +220,7 @@ def test_fine_tune_from_the_shipped_model_and_export(tmp_path):
         ast.literal_eval(meta["imgsz"]) == [160, 160] and meta["stride"] == "32" and meta["task"] == "detect"
     )
     trained_on = ast.literal_eval(meta["trained_on"])
-    assert "apples/DSC_1048" in trained_on  # this run's photo, named by its folder
+    assert f"apples/{crops()[0].name[:8]}" in trained_on  # this run's photos, named by their folder
     shipped = ast.literal_eval(
         ort.InferenceSession(str(REPO / "models" / "fruit.onnx"))
         .get_modelmeta()
