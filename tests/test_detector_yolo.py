@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import cv2
 import numpy as np
 import onnx
 import pytest
@@ -338,3 +339,27 @@ def test_detector_actor_stamps_and_boxes(tmp_path):
     for k, d in enumerate(sink.got):
         assert d.camera == "front" and d.boxes_xyxy.dtype == np.float32
         np.testing.assert_allclose(d.boxes_xyxy[0], [20, 10 + 5 * k, 60, 40 + 5 * k], atol=3)
+
+
+_SHIPPED: dict[int, YoloDetector] = {}
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    h=st.integers(1, 300), w=st.integers(1, 300), side=st.sampled_from([64, 320, 640]), seed=st.integers(0, 9)
+)
+def test_preprocess_blob_is_the_letterboxed_image_over_255(h, w, side, seed):
+    """The blob is NCHW float32 RGB / 255 of a grey-padded, ratio-kept resize, built here independently
+    (the shipped model is dynamic, so the padding is only up to the stride)."""
+    if side not in _SHIPPED:
+        model = Path(__file__).resolve().parents[1] / "models" / "fruit.onnx"
+        _SHIPPED[side] = YoloDetector(DetectorConfig(model, imgsz=side))
+    image = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    blob, lb = _SHIPPED[side].preprocess(image)
+    nw, nh = round(w * lb.scale_x), round(h * lb.scale_y)
+    ref = np.full((lb.input_h, lb.input_w, 3), 114, np.uint8)
+    interp = cv2.INTER_AREA if lb.scale_x < 1 else cv2.INTER_LINEAR
+    resized = image if (nw, nh) == (w, h) else cv2.resize(image, (nw, nh), interpolation=interp)
+    ref[int(lb.pad_y) : int(lb.pad_y) + nh, int(lb.pad_x) : int(lb.pad_x) + nw] = resized
+    assert blob.dtype == np.float32 and blob.flags.c_contiguous
+    np.testing.assert_array_equal(blob, ref.transpose(2, 0, 1)[None].astype(np.float32) / np.float32(255))

@@ -104,7 +104,9 @@ def letterbox_geometry(
 def letterbox(
     image: np.ndarray, input_hw: tuple[int, int], stride: int = 32, auto: bool = False, color: int = 114
 ) -> tuple[np.ndarray, Letterbox]:
-    """Resize `image` (H, W, 3) into the model input with grey borders; returns it and its geometry."""
+    """Resize `image` (H, W, 3) into the model input with grey borders; returns it and its geometry.
+
+    The result is `image` itself when it needs neither resizing nor padding: treat it as read-only."""
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"letterbox: expected an (H, W, 3) image, got shape {image.shape}")
     lb = letterbox_geometry(image.shape[:2], input_hw, stride, auto)
@@ -112,6 +114,8 @@ def letterbox(
     if (new_w, new_h) != (lb.orig_w, lb.orig_h):
         interp = cv2.INTER_AREA if lb.scale_x < 1 else cv2.INTER_LINEAR
         image = cv2.resize(image, (new_w, new_h), interpolation=interp)
+    if (new_w, new_h) == (lb.input_w, lb.input_h):  # nothing to pad (a 4:3 frame at a stride multiple)
+        return image, lb
     out = np.full((lb.input_h, lb.input_w, 3), color, dtype=np.uint8)
     top, left = int(lb.pad_y), int(lb.pad_x)
     out[top : top + new_h, left : left + new_w] = image
@@ -274,7 +278,11 @@ class YoloDetector:
                 f"detector: expected an (H, W, 3) uint8 RGB image, got {image_rgb.dtype} {image_rgb.shape}"
             )
         padded, lb = letterbox(image_rgb, self.input_hw, self.stride, auto=self.dynamic)
-        blob = np.ascontiguousarray(padded.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
+        # HWC uint8 to NCHW float32 / 255 plane by plane: contiguous planes let the divide vectorise and
+        # write the blob once, where a transposed cast then a divide pass over 15 MB twice at 1280 x 960
+        blob = np.empty((1, 3, *padded.shape[:2]), np.float32)
+        for c, plane in enumerate(cv2.split(padded)):
+            np.divide(plane, np.float32(255.0), out=blob[0, c])
         return blob, lb
 
     def infer(self, blob: np.ndarray) -> np.ndarray:

@@ -25,13 +25,6 @@ import yaml
 
 from actors.detector.yolo import scaled_size
 
-# The real apple photos beside the repository (../shared/data/applebbch81), or $CANOPY_APPLE_DATA.
-APPLE_DATA = Path(
-    os.environ.get(
-        "CANOPY_APPLE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data" / "applebbch81"
-    )
-)
-
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
 
