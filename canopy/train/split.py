@@ -143,7 +143,10 @@ def copy_test_subset(root: Path, out: Path, photos: list[str]) -> list[Path]:
 
 def recorded_test_photos(info_json: Path) -> list[str]:
     """The fixed test photo prefixes recorded in a model's json (models/fruit.json)."""
-    info = json.loads(Path(info_json).read_text())
+    try:
+        info = json.loads(Path(info_json).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{info_json}: not a readable model json ({exc})") from None
     try:
         return list(info["test_split"]["test_photos"])
     except KeyError:
