@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from canopy.commands.detect import FLIGHT_UPSCALE
+from actors.detector.factory import FLIGHT_UPSCALE
 
 RGB_HFOV_DEG = 90.0  # the D455 colour camera the simulated flight renders
 
@@ -362,10 +362,13 @@ def count(
     counting never saw. Returns count.json's content and the arrays for the plots."""
     import pycolmap
 
-    from actors.reconstruction.count import CountConfig, count_flight, run_detector, write_outputs
+    from actors.detector.factory import default_model, flight_detector
+    from actors.reconstruction.count import CountConfig, count_flight
+    from actors.reconstruction.flight import trees_from_mission
     from actors.reconstruction.flight_dir import load_flight_log, truth_to_dict
+    from actors.reconstruction.outputs import write_outputs
     from actors.reconstruction.score import FruitTable, score, visible_truth
-    from canopy.commands.count import _trees_from_mission
+    from canopy.errors import UsageError
     from sim.species import get_species
 
     pycolmap.logging.minloglevel = 2
@@ -381,34 +384,37 @@ def count(
     log = out / "flight.mcap"
     t0 = time.perf_counter()
     progress("reading the log", 0, 1)
-    flight = load_flight_log(log, _trees_from_mission(mission_path))
+    flight = load_flight_log(log, trees_from_mission(mission_path))
     frame_truth = log_fruit_truth(log)  # for the ideal detector and for scoring only
     progress("reading the log", 1, 1)
     read_s = time.perf_counter() - t0
     if not flight.frames:
         raise DemoError(f"{log}: the flight recorded no RGB frames")
+    radius = get_species(cfg.species).fruit.radius_m  # the species' typical fruit, not the fruit table
+    config = CountConfig(fruit_radius_m=radius)
     detector: dict[str, Any] = {"kind": cfg.detector}
-    t1 = time.perf_counter()
+    timings: dict[str, float] = {"read_log": read_s}
+    detect = None
     if cfg.detector == "ideal":
+        t1 = time.perf_counter()
         flight.detections = ideal_detections(frame_truth)
+        timings["detector"] = time.perf_counter() - t1
         detector["model"] = "the renderer's fruit boxes (FruitTruth), score 0.9"
     else:
-        from canopy.commands.detect import default_model, flight_detector
-
-        model = Path(cfg.model) if cfg.model else default_model()
-        yolo = flight_detector(
-            model, cfg.conf_threshold, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale
-        )
-        flight.detections = run_detector(flight, yolo.detect, progress)
+        conf = config.tracker.low_thresh if cfg.conf_threshold is None else cfg.conf_threshold
+        try:
+            model = Path(cfg.model) if cfg.model else default_model()
+            yolo = flight_detector(model, conf, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale)
+        except ValueError as exc:  # a missing or malformed model (ModelError), a bad upscale
+            raise UsageError(str(exc)) from None
+        detect = yolo.detect
         detector.update(
             model=str(model), conf_threshold=yolo.config.conf_threshold, input_hw=list(yolo.input_hw)
         )
-    detect_s = time.perf_counter() - t1
-    detector.update(detection_quality(flight.detections, frame_truth))
 
-    radius = get_species(cfg.species).fruit.radius_m  # the species' typical fruit, not the fruit table
-    result = count_flight(flight, CountConfig(fruit_radius_m=radius), None, progress)
-    result.timings_s = {"read_log": read_s, "detector": detect_s, **result.timings_s}
+    result = count_flight(flight, config, detect, progress)
+    result.timings_s = {**timings, **result.timings_s}
+    detector.update(detection_quality(result.detections, frame_truth))
 
     # Scoring, after the count: the orchard's fruit table and the recorded fruit truth.
     table = FruitTable(orchard.fruit_id, orchard.fruit_center, orchard.fruit_radius, orchard.fruit_tree)
@@ -439,7 +445,7 @@ def plot_landmarks(plot: dict, summary: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.reconstruction.count import tree_colour
+    from actors.reconstruction.outputs import tree_colour
 
     cams, lm = np.asarray(plot["cameras"]).reshape(-1, 3), np.asarray(plot["landmarks"]).reshape(-1, 3)
     fx, ft = np.asarray(plot["fruit_xyz"]).reshape(-1, 3), np.asarray(plot["fruit_tree"])

@@ -17,13 +17,13 @@ import pytest
 from test_count_acceptance import ORANGE_COUNT, STEP_M
 from test_count_scenes import fly, row_of_five_flight, side_passes, small_orange_tree
 
+from actors.detector.factory import FLIGHT_UPSCALE, flight_detector
 from actors.reconstruction.count import count_flight
 from actors.reconstruction.score import score, visible_truth
-from canopy.commands.detect import FLIGHT_UPSCALE, flight_detector
 
 
 def _count_from_pixels(sim):
-    detector = flight_detector(None, None, 640, FLIGHT_UPSCALE)
+    detector = flight_detector(None, ORANGE_COUNT.tracker.low_thresh, 640, FLIGHT_UPSCALE)
     flight = replace(sim.flight, detections=None)  # counting must run the detector on the pixels
     result = count_flight(flight, ORANGE_COUNT, detect=detector.detect)
     gt = visible_truth([ft.fruit_ids for ft in sim.frame_truth], 3)

@@ -112,7 +112,7 @@ def test_finds_real_apples_on_held_out_photos():
 def test_finds_rendered_fruit_in_an_orchard_it_never_saw(tmp_path):
     """Flight-sized frames (640 x 480) of a new orchard (dataset seed 5; training used seeds 0, 1 and 2),
     seen at 2x as `canopy count` runs them."""
-    from canopy.commands.detect import flight_detector
+    from actors.detector.factory import flight_detector
     from sim.dataset import DatasetConfig, build_dataset
 
     cfg = DatasetConfig(images=8, seed=5, images_per_orchard=8, species=("apple",))

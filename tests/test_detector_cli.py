@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_detector_yolo import anchor_block, make_yolo_onnx
 
-import canopy.commands.detect as detect_cmd
+import actors.detector.factory as detector_factory
 from canopy.cli import main
 
 
@@ -47,7 +47,7 @@ def test_detect_errors_name_what_is_wrong(tmp_path, capsys, monkeypatch):
     model = make_yolo_onnx(tmp_path / "m.onnx")
     assert main(["detect", str(tmp_path / "missing.png"), "--model", str(model)]) == 2
     assert "missing.png does not exist" in capsys.readouterr().err
-    monkeypatch.setattr(detect_cmd, "DEFAULT_MODEL", tmp_path / "models" / "fruit.onnx")
+    monkeypatch.setattr(detector_factory, "DEFAULT_MODEL", tmp_path / "models" / "fruit.onnx")
     assert main(["detect", str(img)]) == 2
     err = capsys.readouterr().err
     assert "default model" in err and "fruit.onnx is missing" in err

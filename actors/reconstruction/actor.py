@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from actors.messages import Detections, Event, FruitCount, Odometry, RgbFrame
-from actors.reconstruction.count import CountConfig, CountError, count_flight, write_outputs
+from actors.reconstruction.count import CountConfig, CountError, count_flight
 from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeRef
+from actors.reconstruction.outputs import write_outputs
 from runtime import Actor, Input, Output
 
 COUNT_EVENTS = ("landed", "flight_end", "count")

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from actors.messages import CameraIntrinsics, Detections, Odometry
+from actors.mission import Mission
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,16 @@ class TreeRef:
     trunk_xy_m: tuple[float, float]
     row: int = -1
     index: int = -1
+
+    @classmethod
+    def from_mission(cls, mission: Mission) -> list[TreeRef]:
+        """The mission's tree table."""
+        return [cls(t.tree_id, tuple(t.trunk_m), t.row, t.index) for t in mission.trees]
+
+
+def trees_from_mission(path: str | Path) -> list[TreeRef]:
+    """The tree table of a mission file; MissionError (a ValueError) naming the file if it is unreadable."""
+    return TreeRef.from_mission(Mission.load(path))
 
 
 @dataclass

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from actors.messages import Detections, Tracks
-from actors.tracker.bytetrack import ByteTrackConfig, ByteTracker
+from actors.tracker.bytetrack import ByteTrackConfig
+from actors.tracker.multi_camera import MultiCameraTracker
 from runtime import Actor, Input, Output
 
 
@@ -14,27 +13,16 @@ class TrackerActor(Actor):
     tracks = Output(Tracks, "confirmed tracks matched in that frame")
 
     def __init__(
-        self, name: str, config: ByteTrackConfig | None = None, class_ids: tuple[int, ...] | None = None
+        self,
+        name: str,
+        config: ByteTrackConfig | None = None,
+        class_ids: tuple[int, ...] | None = None,
+        nested_share: float | None = None,
     ):
+        """`class_ids`: track only these classes (None: all); `nested_share`: drop boxes nested this much
+        in a better one (None, the default: every box is tracked)."""
         super().__init__(name)
-        self.config = config or ByteTrackConfig()
-        self.class_ids = class_ids  # track only these classes (None: all)
-        self.trackers: dict[str, ByteTracker] = {}
+        self.tracker = MultiCameraTracker(config, class_ids, nested_share)
 
     async def on_detections(self, det: Detections) -> None:
-        tracker = self.trackers.setdefault(det.camera, ByteTracker(self.config))
-        keep = (
-            np.ones(len(det.scores), bool)
-            if self.class_ids is None
-            else np.isin(det.class_ids, self.class_ids)
-        )
-        tracks = tracker.update(det.boxes_xyxy[keep], det.scores[keep])
-        await self.tracks.send(
-            Tracks(
-                det.stamp_ns,
-                det.camera,
-                np.array([t.track_id for t in tracks], dtype=np.int64),
-                np.array([t.box_xyxy for t in tracks], dtype=np.float32).reshape(-1, 4),
-                np.array([t.score for t in tracks], dtype=np.float32),
-            )
-        )
+        await self.tracks.send(self.tracker.update(det))

@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from canopy.commands.detect import FLIGHT_UPSCALE
+from actors.detector.factory import FLIGHT_UPSCALE, UPSCALE_RANGE
 from canopy.errors import JobFailed, UsageError
 
 
@@ -49,23 +49,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-def _trees_from_mission(path: Path):
-    from actors.mission import Mission, MissionError
-    from actors.reconstruction.flight import TreeRef
-
-    try:
-        mission = Mission.load(path)
-    except (MissionError, OSError, ValueError) as exc:
-        raise UsageError(f"mission {path}: {exc}") from None
-    return [TreeRef(t.tree_id, tuple(t.trunk_m), t.row, t.index) for t in mission.trees]
-
-
 def main(args: argparse.Namespace) -> int:
     import pycolmap
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from actors.reconstruction.count import CountConfig, CountError, count_flight, write_outputs
+    from actors.detector.factory import flight_detector
+    from actors.mission import MissionError
+    from actors.reconstruction.count import CountConfig, CountError, count_flight
+    from actors.reconstruction.flight import trees_from_mission
     from actors.reconstruction.flight_dir import FlightFormatError, load_flight, load_truth
+    from actors.reconstruction.outputs import write_outputs
     from actors.reconstruction.score import score, visible_truth
 
     if getattr(args, "verbose", 0) < 2:  # COLMAP's own log lines only with -vv
@@ -74,23 +67,35 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"flight {args.flight} does not exist")
     if args.fruit_radius_m <= 0:
         raise UsageError(f"--fruit-radius-m must be > 0, got {args.fruit_radius_m}")
-    trees = _trees_from_mission(args.mission) if args.mission else None
+    if args.conf is not None and not 0 <= args.conf <= 1:
+        raise UsageError(f"--conf must be in [0, 1], got {args.conf}")
+    lo, hi = UPSCALE_RANGE
+    if not lo <= args.upscale <= hi:
+        raise UsageError(f"--upscale {args.upscale}: expected a factor in [{lo:g}, {hi:g}]")
+    try:
+        trees = trees_from_mission(args.mission) if args.mission else None
+    except MissionError as exc:
+        raise UsageError(f"--mission: {exc}") from None
     try:
         flight = load_flight(args.flight, trees)
     except (FlightFormatError, ValueError) as exc:
         raise UsageError(str(exc)) from None
 
+    config = CountConfig(fruit_radius_m=args.fruit_radius_m)
     detect = None
     if flight.detections is None or args.redetect or args.model is not None:
-        from canopy.commands.detect import flight_detector
+        from canopy.commands.detect import model_or_default
 
         side = max(
             (max(c.intrinsics.width, c.intrinsics.height) for c in flight.cameras.values()), default=640
         )
-        detect = flight_detector(args.model, args.conf, side, args.upscale).detect
+        conf = config.tracker.low_thresh if args.conf is None else args.conf
+        try:
+            detect = flight_detector(model_or_default(args.model), conf, side, args.upscale).detect
+        except ValueError as exc:  # the options are checked above, so this is the model (ModelError)
+            raise UsageError(f"--model: {exc}") from None
         flight.detections = None
 
-    config = CountConfig(fruit_radius_m=args.fruit_radius_m)
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),

@@ -6,41 +6,20 @@ import argparse
 import json
 from pathlib import Path
 
+from actors.detector.factory import DEFAULT_MODEL, default_model
 from canopy.errors import UsageError
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "fruit.onnx"
-FLIGHT_UPSCALE = 2.0  # flight frames are detected at twice their size (see flight_detector)
 
+def model_or_default(model: Path | None) -> Path:
+    """`--model`, or the shipped model; UsageError (exit 2) naming the option if neither exists."""
+    if model is not None:
+        return model
+    from actors.detector.yolo import ModelError
 
-def default_model() -> Path:
-    """The shipped model (models/fruit.onnx), or a clear error if this checkout has none."""
-    if not DEFAULT_MODEL.is_file():
-        raise UsageError(
-            f"no --model given and the default model {DEFAULT_MODEL} is missing; "
-            "pass --model FILE (a YOLOv8-layout ONNX file) or train one with `canopy train-detector`"
-        )
-    return DEFAULT_MODEL
-
-
-def flight_detector(model: Path | None, conf: float | None, frame_px: int, upscale: float):
-    """The detector for a flight's frames (long side `frame_px`), each seen at `upscale` times its size:
-    fruit at alley range are 5-15 px in a 640 x 480 frame; the default model learnt rendered frames at 2x.
-    `conf` None: the counting tracker's low threshold (weaker boxes would be ignored by it anyway)."""
-    from actors.detector.yolo import DetectorConfig, ModelError, YoloDetector, scaled_size
-    from actors.reconstruction.count import CountConfig
-
-    if conf is None:
-        conf = CountConfig().tracker.low_thresh
-    if not 0.25 <= upscale <= 4:
-        raise UsageError(f"--upscale {upscale}: expected a factor in [0.25, 4]")
     try:
-        return YoloDetector(
-            DetectorConfig(
-                model or default_model(), conf_threshold=conf, imgsz=scaled_size(frame_px, upscale)
-            )
-        )
-    except (ModelError, ValueError) as exc:
-        raise UsageError(str(exc)) from None
+        return default_model()
+    except ModelError as exc:
+        raise UsageError(f"no --model given and {exc}") from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,7 +50,7 @@ def main(args: argparse.Namespace) -> int:
 
     from actors.detector.yolo import DetectorConfig, ModelError, YoloDetector
 
-    model = args.model if args.model is not None else default_model()
+    model = model_or_default(args.model)
     try:
         config = DetectorConfig(
             model,

@@ -53,7 +53,7 @@ def _model(args: argparse.Namespace) -> Path | None:
         if not args.model.is_file():
             raise UsageError(f"--model {args.model}: no such file")
         return args.model
-    from canopy.commands.detect import DEFAULT_MODEL
+    from actors.detector.factory import DEFAULT_MODEL
 
     if DEFAULT_MODEL.is_file():
         return DEFAULT_MODEL
