@@ -153,10 +153,9 @@ ROW_SEEDS = [0, 1, 2] if os.environ.get("CANOPY_FULL_ACCEPTANCE") else [0]
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", ROW_SEEDS)
 def test_row_of_five_trees(seed):
-    """Issue 6 (b): within 5% of the truth, tree right for >= 90% of matched fruit. Measured with the ideal
-    detector (seeds 0, 1, 2): -3.6%, -2.7%, -3.7%; precision 0.85, 0.92, 0.88; recall 0.82, 0.89, 0.85.
-    Fruit seen in a few frames at a narrow angle get their depth from the box size (a prior), which puts
-    them on the right tree and in the count but often outside the 2-radius match gate, hence 0.8."""
+    """(b): within 5% of the truth, tree right for >= 90% of matched fruit. Fruit seen in a few frames at a
+    narrow angle get their depth from the box size (a prior), which puts them on the right tree and in the
+    count but often outside the 2-radius match gate, so precision and recall are held to 0.8."""
     sim = row_of_five_flight(seed, 256, 192, STEP_M)
     result = count_flight(sim.flight, ORANGE_COUNT)
     s = _score(sim, result)

@@ -150,7 +150,8 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
 
 
 def row_of_five_flight(seed: int, width: int, height: int, step_m: float, render_images: bool = False):
-    """Issue 6 (b)'s scene: a row of 5 orange trees, the out-bound pass through the canopy beside them."""
+    """The counting acceptance's scene (b): a row of 5 orange trees, the out-bound pass through the canopy
+    beside them."""
     orch = build_orchard(
         1, 5, tree_spacing_m=2.6, species="orange", seed=seed, jitter_m=0.2, height_m=2.5, trunk_height_m=0.6,
         fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,

@@ -1,10 +1,10 @@
-"""Issue 6 with the shipped detector in place of the renderer's ideal boxes.
+"""The counting acceptance with the shipped detector in place of the renderer's ideal boxes.
 
 The scenes of tests/test_count_acceptance.py, rendered at 640 x 480 (the size the model learnt rendered
 fruit at) and detected at twice that size, as `canopy count` does: the whole chain, pixels to count.
-(a), in CI: exactly 12. Before views were judged by their fruit pixels too, 13 (a patch of sunlit soil
-the detector scored 0.51 in 3 frames); before nested boxes were dropped, fragments joined at a share of
-the fruit's radius and the seen rule, 19. (b) renders 3 rows of 400 frames: with
+(a), in CI: exactly 12. A real detector also boxes things that are not fruit and parts of fruit, which
+the fruit-pixel check (a sunlit patch of soil has no fruit colour) and the nested-box filter (one fruit,
+one box per frame) keep out of the count. (b) renders 3 rows of 400 frames: with
 CANOPY_FULL_ACCEPTANCE=1 only, on the seeds in CANOPY_ROW_SEEDS (default 0,1,2).
 """
 
@@ -47,9 +47,7 @@ def test_small_tree_with_the_shipped_detector():
 @pytest.mark.skipif(not os.environ.get("CANOPY_FULL_ACCEPTANCE"), reason="renders 3 rows of 400 frames")
 @pytest.mark.parametrize("seed", [int(s) for s in os.environ.get("CANOPY_ROW_SEEDS", "0,1,2").split(",")])
 def test_row_of_five_trees_with_the_shipped_detector(seed):
-    """Issue 6 (b) from pixels. Measured (seeds 0, 1, 2): -3.8%, -2.7%, -3.7%; precision 0.88, 0.86, 0.88;
-    recall 0.85, 0.84, 0.85. Seeds 3-8 (CANOPY_ROW_SEEDS=3,4,5,6,7,8): +3.0%, 0.0%, +8.0%, +2.6%,
-    0.0%, -11.8% (seed 5: a glimpse and a misplaced fruit; seed 8: fruit the detector never finds)."""
+    """(b) from pixels, held to the same bounds as with the renderer's boxes."""
     result, s = _count_from_pixels(row_of_five_flight(seed, 640, 480, STEP_M, render_images=True))
     assert abs(s["error_pct"]) <= 5.0 and s["precision"] >= 0.8 and s["recall"] >= 0.8
     assert s["tree_accuracy"] >= 0.9

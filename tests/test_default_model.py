@@ -19,7 +19,7 @@ from canopy.train.data import APPLE_DATA
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "fruit.onnx"
-RENDERED_RECALL, RENDERED_PRECISION = 0.7, 0.7  # measured 0.82, 0.85 on 60 boxes (previous model 0.75, 0.82)
+RENDERED_RECALL, RENDERED_PRECISION = 0.7, 0.7  # floors on held-out rendered frames (any retrained model too)
 
 
 def _meta() -> dict:
