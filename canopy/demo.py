@@ -355,6 +355,21 @@ def detection_quality(detections: dict, frame_truth: list, iou_min: float = 0.5)
     }
 
 
+def _model_detector(cfg: DemoConfig, config, info: dict[str, Any]) -> Callable:
+    """The ONNX detector's `detect` for the demo's frames; what it is goes into `info`."""
+    from actors.detector.factory import default_model, flight_detector
+    from canopy.errors import UsageError
+
+    conf = config.tracker.low_thresh if cfg.conf_threshold is None else cfg.conf_threshold
+    try:
+        model = Path(cfg.model) if cfg.model else default_model()
+        yolo = flight_detector(model, conf, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale)
+    except ValueError as exc:  # a missing or malformed model (ModelError), a bad upscale
+        raise UsageError(str(exc)) from None
+    info.update(model=str(model), conf_threshold=yolo.config.conf_threshold, input_hw=list(yolo.input_hw))
+    return yolo.detect
+
+
 def count(
     cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None, count_dir: str = "count"
 ) -> tuple[dict, dict]:
@@ -362,13 +377,11 @@ def count(
     counting never saw. Returns count.json's content and the arrays for the plots."""
     import pycolmap
 
-    from actors.detector.factory import default_model, flight_detector
     from actors.reconstruction.count import CountConfig, count_flight
     from actors.reconstruction.flight import trees_from_mission
     from actors.reconstruction.flight_dir import load_flight_log, truth_to_dict
     from actors.reconstruction.outputs import write_outputs
     from actors.reconstruction.score import FruitTable, score, visible_truth
-    from canopy.errors import UsageError
     from sim.species import get_species
 
     pycolmap.logging.minloglevel = 2
@@ -401,16 +414,7 @@ def count(
         timings["detector"] = time.perf_counter() - t1
         detector["model"] = "the renderer's fruit boxes (FruitTruth), score 0.9"
     else:
-        conf = config.tracker.low_thresh if cfg.conf_threshold is None else cfg.conf_threshold
-        try:
-            model = Path(cfg.model) if cfg.model else default_model()
-            yolo = flight_detector(model, conf, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale)
-        except ValueError as exc:  # a missing or malformed model (ModelError), a bad upscale
-            raise UsageError(str(exc)) from None
-        detect = yolo.detect
-        detector.update(
-            model=str(model), conf_threshold=yolo.config.conf_threshold, input_hw=list(yolo.input_hw)
-        )
+        detect = _model_detector(cfg, config, detector)
 
     result = count_flight(flight, config, detect, progress)
     result.timings_s = {**timings, **result.timings_s}

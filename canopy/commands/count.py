@@ -49,20 +49,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-def main(args: argparse.Namespace) -> int:
-    import pycolmap
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from actors.detector.factory import flight_detector
+def _flight(args: argparse.Namespace):
+    """The options checked, and the flight loaded with the mission's trees."""
     from actors.mission import MissionError
-    from actors.reconstruction.count import CountConfig, CountError, count_flight
     from actors.reconstruction.flight import trees_from_mission
-    from actors.reconstruction.flight_dir import FlightFormatError, load_flight, load_truth
-    from actors.reconstruction.outputs import write_outputs
-    from actors.reconstruction.score import score, visible_truth
+    from actors.reconstruction.flight_dir import FlightFormatError, load_flight
 
-    if getattr(args, "verbose", 0) < 2:  # COLMAP's own log lines only with -vv
-        pycolmap.logging.minloglevel = 2
     if not args.flight.exists():
         raise UsageError(f"flight {args.flight} does not exist")
     if args.fruit_radius_m <= 0:
@@ -77,32 +69,36 @@ def main(args: argparse.Namespace) -> int:
     except MissionError as exc:
         raise UsageError(f"--mission: {exc}") from None
     try:
-        flight = load_flight(args.flight, trees)
+        return load_flight(args.flight, trees)
     except (FlightFormatError, ValueError) as exc:
         raise UsageError(str(exc)) from None
 
-    config = CountConfig(fruit_radius_m=args.fruit_radius_m)
-    detect = None
-    if flight.detections is None or args.redetect or args.model is not None:
-        from canopy.commands.detect import model_or_default
 
-        side = max(
-            (max(c.intrinsics.width, c.intrinsics.height) for c in flight.cameras.values()), default=640
-        )
-        conf = config.tracker.low_thresh if args.conf is None else args.conf
-        try:
-            detect = flight_detector(model_or_default(args.model), conf, side, args.upscale).detect
-        except ValueError as exc:  # the options are checked above, so this is the model (ModelError)
-            raise UsageError(f"--model: {exc}") from None
-        flight.detections = None
+def _detector(args: argparse.Namespace, flight, config):
+    """The detector to run on the frames, or None to count the recorded detections."""
+    from actors.detector.factory import flight_detector
+    from canopy.commands.detect import model_or_default
 
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        transient=True,
-    ) as bar:
+    if flight.detections is not None and not args.redetect and args.model is None:
+        return None
+    side = max((max(c.intrinsics.width, c.intrinsics.height) for c in flight.cameras.values()), default=640)
+    conf = config.tracker.low_thresh if args.conf is None else args.conf
+    try:
+        detect = flight_detector(model_or_default(args.model), conf, side, args.upscale).detect
+    except ValueError as exc:  # the options are checked before, so this is the model (ModelError)
+        raise UsageError(f"--model: {exc}") from None
+    flight.detections = None
+    return detect
+
+
+def _count(flight, config, detect, workdir: Path):
+    """count_flight with a progress bar per stage."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from actors.reconstruction.count import CountError, count_flight
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, transient=True) as bar:
         tasks: dict[str, int] = {}
 
         def progress(stage: str, done: int, total: int) -> None:
@@ -111,9 +107,24 @@ def main(args: argparse.Namespace) -> int:
             bar.update(tasks[stage], completed=done)
 
         try:
-            result = count_flight(flight, config, detect, progress, workdir=args.out / "colmap")
+            return count_flight(flight, config, detect, progress, workdir=workdir)
         except CountError as exc:
             raise JobFailed(str(exc)) from None
+
+
+def main(args: argparse.Namespace) -> int:
+    import pycolmap
+
+    from actors.reconstruction.count import CountConfig
+    from actors.reconstruction.flight_dir import load_truth
+    from actors.reconstruction.outputs import write_outputs
+    from actors.reconstruction.score import score, visible_truth
+
+    if getattr(args, "verbose", 0) < 2:  # COLMAP's own log lines only with -vv
+        pycolmap.logging.minloglevel = 2
+    flight = _flight(args)
+    config = CountConfig(fruit_radius_m=args.fruit_radius_m)
+    result = _count(flight, config, _detector(args, flight, config), args.out / "colmap")
 
     extra = {"flight": str(args.flight)}
     truth = (
