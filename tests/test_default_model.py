@@ -21,7 +21,7 @@ from canopy.train.split import draw_test_photos
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "fruit.onnx"
-RENDERED_RECALL, RENDERED_PRECISION = 0.7, 0.7  # measured 0.82, 0.85 on 60 boxes (previous model 0.75, 0.82)
+RENDERED_RECALL, RENDERED_PRECISION = 0.7, 0.7  # floors on held-out rendered frames (any retrained model too)
 
 
 def _meta() -> dict:
@@ -161,7 +161,7 @@ def test_finds_real_apples_on_held_out_photos():
 def test_finds_rendered_fruit_in_an_orchard_it_never_saw(tmp_path):
     """Flight-sized frames (640 x 480) of a new orchard (dataset seed 5; training used seeds 0, 1 and 2),
     seen at 2x as `canopy count` runs them."""
-    from canopy.commands.detect import flight_detector
+    from actors.detector.factory import flight_detector
     from sim.dataset import DatasetConfig, build_dataset
 
     cfg = DatasetConfig(images=8, seed=5, images_per_orchard=8, species=("apple",))

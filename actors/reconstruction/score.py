@@ -86,8 +86,8 @@ class PipelineTrace:
     @classmethod
     def from_count(cls, result) -> PipelineTrace:
         """From a `count.CountResult` (which must carry its detections and tracks)."""
-        if result.detections is None or result.tracks is None:
-            raise ValueError("score: the count result carries no detections or tracks to trace")
+        if not result.tracks:
+            raise ValueError("score: the count result carries no tracks to trace")
         lm = result.landmarks
         keys = lm.merged_keys if len(lm.merged_keys) == len(lm) else [[k] for k in lm.keys]
         return cls(
