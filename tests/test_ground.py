@@ -14,6 +14,9 @@ import threading
 import time
 from pathlib import Path
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 sys.path.insert(0, str(Path(__file__).parent))
 from mosquitto import Broker  # noqa: E402
 from test_telemetry import TOKEN, build  # noqa: E402
@@ -22,7 +25,7 @@ from actors.messages import Command  # noqa: E402
 from actors.telemetry.mqtt import LinkConfig  # noqa: E402
 from canopy.ground import link as ground_link  # noqa: E402
 from canopy.ground.tui import GroundApp  # noqa: E402
-from canopy.ground.view import GroundView, count_text  # noqa: E402
+from canopy.ground.view import COLUMNS, GroundView, count_text, per_tree_text  # noqa: E402
 from runtime import WallClock  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -214,7 +217,7 @@ async def _until(pilot, pred, timeout_s: float, what: str) -> None:
 
 
 def _log(app) -> list[str]:
-    return [line.split(" ", 1)[1] for line in app.query_one("#log").lines]
+    return [line.split(" ", 1)[1] for line in app.log_view.lines]
 
 
 def test_tui_keys_send_commands_and_show_acks():
@@ -225,7 +228,7 @@ def test_tui_keys_send_commands_and_show_acks():
         broker = ground_link.Broker("127.0.0.1", port)
         app = GroundApp(broker, TOKEN, ack_timeout_s=10)
         async with app.run_test(size=(160, 30)) as pilot:
-            table = app.query_one("#vehicles")
+            table = app.table
             await _until(pilot, lambda: table.row_count == 1, 15, "vehicle in the table")
             await pilot.press("p")
             await _until(pilot, lambda: len(app.acks) == 1, 15, "ack of pause")
@@ -233,6 +236,7 @@ def test_tui_keys_send_commands_and_show_acks():
             await _until(
                 pilot, lambda: app.screen.id != "_default" and app.screen.query("#question"), 5, "question"
             )
+            await pilot.pause(0.6)  # the 4 Hz redraw goes on under the question
             question = str(app.screen.query_one("#question").content)
             await pilot.press("n")
             await pilot.press("l", "y")
@@ -242,7 +246,7 @@ def test_tui_keys_send_commands_and_show_acks():
             ours = _log(app)
         wrong = GroundApp(broker, "guess")
         async with wrong.run_test(size=(160, 30)) as pilot:
-            await _until(pilot, lambda: wrong.query_one("#vehicles").row_count == 1, 15, "vehicle")
+            await _until(pilot, lambda: wrong.table.row_count == 1, 15, "vehicle")
             await pilot.press("r")
             await _until(pilot, lambda: wrong.acks, 15, "ack of resume")
             theirs = _log(wrong)
@@ -260,3 +264,33 @@ def test_tui_keys_send_commands_and_show_acks():
     assert "land accepted" in row[9]
     assert "v1: resume refused: unauthorised: wrong command token" in theirs
     assert commands(sink) == ["pause", "land"]  # the cancelled land and the refused resume never arrived
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
+_fields = ("mode", "armed", "position_m", "velocity_mps", "battery_v", "battery_remaining", "actors")
+_fields += ("channels", "failsafe", "count", "per_tree", "final", "accepted", "action", "reason", "text")
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.sampled_from(["status", "state", "health", "count", "events", "cmd/ack", "cmd", "x/y"]),
+    st.one_of(
+        st.binary(max_size=40),
+        st.dictionaries(st.sampled_from(_fields), _json, max_size=6).map(lambda d: json.dumps(d).encode()),
+        _json.map(lambda v: json.dumps(v).encode()),
+    ),
+)
+def test_any_message_folds_in_without_raising(kind, payload):
+    """Whatever a broker delivers (another client may publish anything), the view and its row survive."""
+    v = GroundView()
+    v.update(f"canopy/a/{kind}", payload)
+    for vehicle in v.vehicles.values():
+        row = GroundView.row(vehicle)
+        assert len(row) == len(COLUMNS) and all(isinstance(c, str) for c in row)
+        count_text(vehicle)
+        per_tree_text(vehicle.count)
+        json.dumps(v.as_json())

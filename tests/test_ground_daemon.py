@@ -44,7 +44,7 @@ async def _operate(port: int, token: str, events: _Lines, states: _Lines, send) 
     script (refused, on the ground), then `start` from a script; once it climbs, `l` then `y` in the UI."""
     app = GroundApp(ground_link.Broker("127.0.0.1", port), token, ack_timeout_s=15)
     async with app.run_test(size=(160, 30)) as pilot:
-        table = app.query_one("#vehicles")
+        table = app.table
         deadline = time.monotonic() + 60
         while table.row_count == 0 and time.monotonic() < deadline:
             await pilot.pause(0.05)
@@ -56,7 +56,7 @@ async def _operate(port: int, token: str, events: _Lines, states: _Lines, send) 
         deadline = time.monotonic() + 20
         while not app.acks and time.monotonic() < deadline:
             await pilot.pause(0.05)
-        return results, [line.split(" ", 1)[1] for line in app.query_one("#log").lines]
+        return results, [line.split(" ", 1)[1] for line in app.log_view.lines]
 
 
 @pytest.mark.slow

@@ -24,9 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from actors.telemetry.commands import ACTIONS
 from canopy.errors import JobFailed, UsageError, check_output_file
-
-ACTIONS = ("start", "pause", "resume", "return", "land")
 
 
 class _SecretArgument(argparse.Action):

@@ -23,10 +23,10 @@ from typing import Any
 
 import aiomqtt
 
+from actors.telemetry.commands import ACTIONS
 from canopy.ground.secrets import TOKEN_ENV
 from canopy.ground.view import GroundView
 
-ACTIONS = ("start", "pause", "resume", "return", "land")
 SUBSCRIPTION = "canopy/+/#"
 # what the vehicle side accepts as an id; anything else (an MQTT wildcard, a slash) names no vehicle
 VEHICLE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")

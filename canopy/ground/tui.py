@@ -13,6 +13,7 @@ import time
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Vertical
+from textual.content import Content
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Header, Label, Log, Static
 
@@ -74,14 +75,18 @@ class GroundApp(App):
         self.acks: list[str] = []  # every ack line the log showed, for scripts reading the app
 
     def compose(self) -> ComposeResult:
+        # kept as attributes: `query_one` looks at the screen on top, which is the confirmation when asked
+        self.table = DataTable(id="vehicles", cursor_type="row", zebra_stripes=True)
+        self.detail = Static("no vehicle yet", id="detail")
+        self.log_view = Log(id="log", max_lines=500)
         yield Header()
-        yield DataTable(id="vehicles", cursor_type="row", zebra_stripes=True)
-        yield Static("no vehicle yet", id="detail")
-        yield Log(id="log", max_lines=500)
+        yield self.table
+        yield self.detail
+        yield self.log_view
         yield Footer()
 
     def on_mount(self) -> None:
-        table = self.query_one("#vehicles", DataTable)
+        table = self.table
         for col in COLUMNS:
             table.add_column(col, key=col)
         self.sub_title = f"{self.link.broker}: connecting"
@@ -96,16 +101,19 @@ class GroundApp(App):
         except LoginRefused as exc:
             self.sub_title = f"{self.link.broker}: login refused"
             self._say(str(exc))
+        except Exception as exc:  # noqa: BLE001 - the operator must see why the view went still
+            self.sub_title = f"{self.link.broker}: link stopped"
+            self._say(f"the MQTT link stopped: {type(exc).__name__}: {exc}")
 
     def _on_link(self, up: bool, text: str) -> None:
         self.sub_title = f"{self.link.broker}: {'connected' if up else 'disconnected'}"
         self._say(text)
 
     def _say(self, line: str) -> None:
-        self.query_one("#log", Log).write_line(f"{time.strftime('%H:%M:%S')} {line}")
+        self.log_view.write_line(f"{time.strftime('%H:%M:%S')} {line}")
 
     def _refresh(self) -> None:
-        table = self.query_one("#vehicles", DataTable)
+        table = self.table
         have = {k.value for k in table.rows}
         for vid in sorted(self.view.vehicles):
             row = GroundView.row(self.view.vehicles[vid])
@@ -117,14 +125,15 @@ class GroundApp(App):
         vid = self.selected()
         if vid is not None:
             v = self.view.vehicles[vid]
-            self.query_one("#detail", Static).update(
+            text = (
                 f"{vid}: count {count_text(v)}; per tree {per_tree_text(v.final_count or v.live_count)}; "
-                f"last ack {ack_text(v.last_ack)}",
+                f"last ack {ack_text(v.last_ack)}"
             )
+            self.detail.update(Content(text))  # the vehicle's text, not markup
 
     def selected(self) -> str | None:
         """The vehicle under the cursor (the only one, when there is one)."""
-        table = self.query_one("#vehicles", DataTable)
+        table = self.table
         if table.row_count == 0:
             return None
         key, _ = table.coordinate_to_cell_key(table.cursor_coordinate)

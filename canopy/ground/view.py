@@ -14,6 +14,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from rich.markup import escape
+
 ACK_HISTORY = 20
 
 
@@ -111,29 +113,27 @@ class GroundView:
     @staticmethod
     def row(v: Vehicle) -> list[str]:
         """The vehicle's table row, in rich markup, in the order of `COLUMNS`."""
-        from rich.markup import escape
-
         s = v.state or {}
-        status = {"online": "[green]online[/]", "offline": "[red]offline[/]"}.get(v.status, v.status)
+        status = {"online": "[green]online[/]", "offline": "[red]offline[/]"}.get(v.status, escape(v.status))
         pos = s.get("position_m")
         position = ", ".join(f"{x:.1f}" for x in pos) if _numbers(pos, 3) else "-"
         vel = s.get("velocity_mps")
         speed = f"{math.sqrt(sum(x * x for x in vel)):.2f}" if _numbers(vel, 3) else "-"
         batt = s.get("battery_v")
         rem = s.get("battery_remaining")
-        battery = "-" if not isinstance(batt, int | float) else f"{batt:.1f} V"
-        if isinstance(rem, int | float):
+        battery = f"{batt:.1f} V" if _numbers([batt], 1) else "-"
+        if _numbers([rem], 1):
             battery += f" {100 * rem:.0f}%"
-        armed = {True: "yes", False: "no"}.get(s.get("armed"), "-")
+        armed = {True: "yes", False: "no"}.get(s["armed"]) if isinstance(s.get("armed"), bool) else "-"
         return [
-            v.vehicle_id,
+            escape(v.vehicle_id),
             status,
-            str(s.get("mode") or "-"),
+            escape(str(s.get("mode") or "-")),
             armed,
             position,
             speed,
             battery,
-            count_text(v),
+            escape(count_text(v)),
             _health(v.health),
             escape(ack_text(v.last_ack)),  # reasons and events are the vehicle's text, not markup
             escape(_event(v.last_event)),
@@ -189,20 +189,31 @@ def ack_text(ack: dict[str, Any] | None) -> str:
 
 
 def _numbers(x: Any, n: int) -> bool:
-    return isinstance(x, list) and len(x) == n and all(isinstance(v, int | float) for v in x)
+    """A list of `n` finite numbers (anyone may publish on a vehicle's topics: never trust a shape)."""
+    if not (isinstance(x, list) and len(x) == n):
+        return False
+    try:
+        return all(isinstance(v, int | float) and math.isfinite(v) for v in x)
+    except OverflowError:  # an integer too large for a float
+        return False
 
 
 def _health(h: dict[str, Any] | None) -> str:
     if not h:
         return "-"
-    actors = h.get("actors") or {}
+    actors = h.get("actors")
+    actors = actors if isinstance(actors, dict) else {}
+    channels = h.get("channels")
+    channels = channels if isinstance(channels, dict) else {}
     bad = [
         n for n, a in actors.items() if isinstance(a, dict) and a.get("status") in ("failed", "restarting")
     ]
-    drops = sum(c.get("dropped", 0) for c in (h.get("channels") or {}).values() if isinstance(c, dict))
+    drops = sum(
+        c["dropped"] for c in channels.values() if isinstance(c, dict) and type(c.get("dropped")) is int
+    )
     text = f"{len(actors) - len(bad)}/{len(actors)} ok" if actors else "no actors"
     if bad:
-        text += f" [red]failed: {', '.join(sorted(bad)[:3])}[/]"
+        text += f" [red]failed: {escape(', '.join(sorted(bad)[:3]))}[/]"
     text += f", {drops} drops"
     if h.get("failsafe"):
         text += " [red]FAILSAFE[/]"
