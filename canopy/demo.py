@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from canopy.commands.detect import FLIGHT_UPSCALE
+from sim.orchard_gen import OrchardLayout
 
 RGB_HFOV_DEG = 90.0  # the D455 colour camera the simulated flight renders
 
@@ -46,11 +47,9 @@ class DemoConfig:
     """Sizes of one demo run; `quick()` is the CI version."""
 
     seed: int = 0
-    species: str = "apple"
-    rows: int = 2
-    trees_per_row: int = 3
-    tree_spacing_m: float = 4.0
-    row_spacing_m: float = 6.0
+    layout: OrchardLayout = OrchardLayout(
+        species="apple", rows=2, trees_per_row=3, tree_spacing_m=4.0, row_spacing_m=6.0
+    )
     study_blocks: int = 2
     study_heights_m: tuple[float, ...] = (1.5, 2.0, 2.5, 3.0)
     study_rigs: tuple[str, ...] = ("front", "side_pair")
@@ -74,7 +73,7 @@ class DemoConfig:
     @classmethod
     def quick_config(cls, **kw) -> DemoConfig:
         base = dict(
-            trees_per_row=1,
+            layout=replace(cls.layout, trees_per_row=1),
             study_blocks=1,
             study_heights_m=(1.5, 2.0),  # low: takeoff and landing are most of a short flight
             study_step_m=1.0,
@@ -124,13 +123,7 @@ def heights_config(cfg: DemoConfig):
     from sim.studies import CameraConfig, HeightsConfig, OrchardConfig
 
     return HeightsConfig(
-        orchard=OrchardConfig(
-            species=cfg.species,
-            rows=cfg.rows,
-            trees_per_row=cfg.trees_per_row,
-            row_spacing_m=cfg.row_spacing_m,
-            tree_spacing_m=cfg.tree_spacing_m,
-        ),
+        orchard=OrchardConfig(cfg.layout),
         camera=CameraConfig(
             hfov_deg=RGB_HFOV_DEG,
             vfov_deg=cfg.vfov_deg,
@@ -260,11 +253,7 @@ def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tu
         log.unlink()
     opts = FlightOptions(
         seed=cfg.seed,
-        species=cfg.species,
-        rows=cfg.rows,
-        trees_per_row=cfg.trees_per_row,
-        tree_spacing_m=cfg.tree_spacing_m,
-        row_spacing_m=cfg.row_spacing_m,
+        layout=cfg.layout,
         height_m=mission.height_m,
         rig=mission.rig,
         mission=str(mission_path),
@@ -406,7 +395,7 @@ def count(
     detect_s = time.perf_counter() - t1
     detector.update(detection_quality(flight.detections, frame_truth))
 
-    radius = get_species(cfg.species).fruit.radius_m  # the species' typical fruit, not the fruit table
+    radius = get_species(cfg.layout.species).fruit.radius_m  # the species' typical fruit, not the fruit table
     result = count_flight(flight, CountConfig(fruit_radius_m=radius), None, progress)
     result.timings_s = {"read_log": read_s, "detector": detect_s, **result.timings_s}
 
@@ -675,13 +664,13 @@ def run_demo(cfg: DemoConfig, out: Path, console=None) -> dict:
         with times.stage("orchard"):
             orchard = build_demo_orchard(cfg)
         summary["orchard"] = {
-            "species": cfg.species,
-            "rows": cfg.rows,
+            "species": cfg.layout.species,
+            "rows": cfg.layout.rows,
             "trees": len(orchard.trees),
             "fruit": int(len(orchard.fruit_id)),
             "faces": int(orchard.n_faces),
-            "tree_spacing_m": cfg.tree_spacing_m,
-            "row_spacing_m": cfg.row_spacing_m,
+            "tree_spacing_m": cfg.layout.tree_spacing_m,
+            "row_spacing_m": cfg.layout.row_spacing_m,
         }
         stage_done("orchard", task)
 

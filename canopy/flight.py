@@ -35,7 +35,7 @@ from runtime.bytelink import MemoryLink
 from sim.cameras import make_rig
 from sim.obstacles import Obstacle, place_obstacles, with_obstacles
 from sim.orchard import Orchard
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.paths import mission_from_path, row_line
 from sim.quadrotor import QuadrotorParams
 from sim.render import Renderer
@@ -45,12 +45,8 @@ from sim.world import World, WorldConfig
 
 @dataclass(frozen=True)
 class FlightOptions:
-    seed: int = 0
-    species: str = "walnut"
-    rows: int = 2
-    trees_per_row: int = 3
-    tree_spacing_m: float = 5.0
-    row_spacing_m: float = 6.0
+    seed: int = 0  # the orchard's, the sensors' and the graph's
+    layout: OrchardLayout = OrchardLayout(rows=2, trees_per_row=3, tree_spacing_m=5.0, row_spacing_m=6.0)
     height_m: float = 2.0
     rig: str = "front"
     mission: str | None = None  # a mission file instead of a straight line down the first row gap
@@ -74,14 +70,7 @@ class Scene:
 
 
 def make_scene(opts: FlightOptions) -> Scene:
-    orchard = build_orchard(
-        rows=opts.rows,
-        trees_per_row=opts.trees_per_row,
-        tree_spacing_m=opts.tree_spacing_m,
-        row_spacing_m=opts.row_spacing_m,
-        species=opts.species,
-        seed=opts.seed,
-    )
+    orchard = build_orchard(opts.layout, opts.seed)
     if opts.mission:
         mission = Mission.load(opts.mission)
     else:

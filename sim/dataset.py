@@ -22,7 +22,7 @@ import yaml
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
 from sim.orchard import PART_LEAF, Orchard
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Lighting, Renderer, look_at
 from sim.species import get_species
 
@@ -37,11 +37,13 @@ class DatasetConfig:
     seed: int = 0
     images_per_orchard: int = 20
     val_fraction: float = 0.2
-    species: Sequence[str] = SPECIES
+    species: Sequence[str] = SPECIES  # each orchard draws one of these
     hfov_deg: float = 90.0
     min_box_px: float = 4.0  # smaller boxes are left out of the labels (and of the counts)
     min_visible: float = 0.25
     jpeg_quality: int = 92
+    # The grid of every orchard. There is no one layout here: each orchard draws its species and
+    # spacings (OrchardDraw), and `make_orchard` puts them into its OrchardLayout.
     rows: int = 2
     trees_per_row: int = 3
 
@@ -106,13 +108,17 @@ def draw_orchard(cfg: DatasetConfig, index: int) -> OrchardDraw:
 
 
 def make_orchard(cfg: DatasetConfig, d: OrchardDraw) -> Orchard:
-    return build_orchard(
+    """The drawn orchard: the dataset's grid size, the draw's species, spacings and tree sizes."""
+    layout = OrchardLayout(
+        species=d.species,
         rows=cfg.rows,
         trees_per_row=cfg.trees_per_row,
         tree_spacing_m=d.tree_spacing_m,
         row_spacing_m=d.row_spacing_m,
-        species=d.species,
-        seed=d.seed,
+    )
+    return build_orchard(
+        layout,
+        d.seed,
         height_m=d.height_m,
         trunk_height_m=d.trunk_height_m,
         leaf_density=d.leaf_density,

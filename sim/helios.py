@@ -24,7 +24,7 @@ import json
 import logging
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from runtime import derive_rng
 from sim.orchard import PART_BRANCH, PART_FRUIT, PART_LEAF, PART_TRUNK, Orchard
-from sim.orchard_gen import TreeWithFruit, lay_out, unit_sphere
+from sim.orchard_gen import OrchardLayout, TreeWithFruit, lay_out, unit_sphere
 from sim.species import ORANGE, FruitRule, place_fruit
 
 CACHE_VERSION = 1
@@ -330,13 +330,9 @@ def _scale_fruit(tree: TreeWithFruit, radius_m: float) -> None:
 
 
 def build_helios_orchard(
-    rows: int = 1,
-    trees_per_row: int = 1,
-    tree_spacing_m: float = 6.0,
-    row_spacing_m: float = 8.0,
-    species: str | Sequence[str] = "walnut",
+    layout: OrchardLayout,
     seed: int = 0,
-    jitter_m: float = 0.2,
+    *,
     trunk_height_m: float | None = None,
     fruit_radius_m: float | None = None,
     age_days: float | None = None,
@@ -345,21 +341,11 @@ def build_helios_orchard(
     progress: Callable[[int, int], None] | None = None,
 ) -> Orchard:
     """Like `sim.orchard_gen.build_orchard`, with trees grown by Helios (same layout and ids)."""
-    if int(rows) != rows or rows < 1 or int(trees_per_row) != trees_per_row or trees_per_row < 1:
-        raise ValueError(
-            f"build_helios_orchard: rows and trees_per_row must be integers >= 1, got {rows}, {trees_per_row}"
-        )
-    for name, v in (("tree_spacing_m", tree_spacing_m), ("row_spacing_m", row_spacing_m)):
-        if not v > 0:
-            raise ValueError(f"build_helios_orchard: {name} must be > 0, got {v}")
-    if not jitter_m >= 0:
-        raise ValueError(f"build_helios_orchard: jitter_m must be >= 0, got {jitter_m}")
     if fruit_radius_m is not None and not fruit_radius_m > 0:
         raise ValueError(f"build_helios_orchard: fruit_radius_m must be > 0, got {fruit_radius_m}")
-    names = [species] if isinstance(species, str) else list(species)
-    names = [str(n).strip().lower() for n in names]
+    names = [str(n).strip().lower() for n in layout.species_names]
     bad = [n for n in names if n not in HELIOS_MODELS]
-    if not names or bad:
+    if bad:
         raise ValueError(
             f"build_helios_orchard: unknown species {bad or names}; expected one of "
             f"{', '.join(HELIOS_MODELS)}"
@@ -376,8 +362,7 @@ def build_helios_orchard(
             _scale_fruit(t, fruit_radius_m)
         return t, sp
 
-    grid = (rows, trees_per_row, tree_spacing_m, row_spacing_m, seed, jitter_m, ground_margin_m)
-    orchard = lay_out(grow, "helios", *grid, progress=progress)
+    orchard = lay_out(grow, "helios", layout, seed, ground_margin_m, progress=progress)
     orchard.meta.update(  # the leaf fraction is known once every tree has grown
         species=names,
         helios_models=[HELIOS_MODELS[n].label for n in names],

@@ -8,7 +8,7 @@ the orchard around it grows. Fruit ids run 0..K-1 over the whole orchard in tree
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +17,42 @@ from runtime import derive_rng
 from sim.orchard import PART_FRUIT, PART_GROUND, Orchard, TreeInfo
 from sim.species import Species, get_species, place_fruit
 from sim.weberpenn import build_tree
+
+
+@dataclass(frozen=True)
+class OrchardLayout:
+    """Where the trees stand and which species each is: the grid of the module docstring.
+
+    species: one preset name (or Species) or several, given to trees in turn by tree id (mixed rows).
+    jitter_m: each trunk moves by up to this much in x and y (uniform). The seed is not part of the
+    layout: every caller's seed also drives more than the orchard (a study's blocks, a flight's sensors).
+    """
+
+    species: str | Species | tuple[str | Species, ...] = "walnut"
+    rows: int = 1
+    trees_per_row: int = 1
+    tree_spacing_m: float = 6.0
+    row_spacing_m: float = 8.0
+    jitter_m: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.species, str | Species):  # a list from a command line or a preset table
+            object.__setattr__(self, "species", tuple(self.species))
+        if not self.species:
+            raise ValueError("orchard layout: species must name at least one preset")
+        for name in ("rows", "trees_per_row"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"orchard layout: {name} must be an integer >= 1, got {v}")
+            object.__setattr__(self, name, int(v))
+        _check("tree_spacing_m", self.tree_spacing_m, 0.0, where="orchard layout")
+        _check("row_spacing_m", self.row_spacing_m, 0.0, where="orchard layout")
+        _check("jitter_m", self.jitter_m, 0.0, strict=False, where="orchard layout")
+
+    @property
+    def species_names(self) -> list[str | Species]:
+        """The species in tree-id order of their turns (one entry for a single preset)."""
+        return [self.species] if isinstance(self.species, str | Species) else list(self.species)
 
 
 @dataclass
@@ -98,19 +134,15 @@ def ground_plane(xmin: float, xmax: float, ymin: float, ymax: float, cells: int 
     )
 
 
-def _check(name: str, value: float, lo: float, strict: bool = True) -> None:
+def _check(name: str, value: float, lo: float, strict: bool = True, where: str = "build_orchard") -> None:
     if not np.isfinite(value) or (value <= lo if strict else value < lo):
-        raise ValueError(f"build_orchard: {name} must be {'>' if strict else '>='} {lo}, got {value}")
+        raise ValueError(f"{where}: {name} must be {'>' if strict else '>='} {lo}, got {value}")
 
 
 def build_orchard(
-    rows: int = 1,
-    trees_per_row: int = 1,
-    tree_spacing_m: float = 6.0,
-    row_spacing_m: float = 8.0,
-    species: str | Species | Sequence[str | Species] = "walnut",
+    layout: OrchardLayout,
     seed: int = 0,
-    jitter_m: float = 0.2,
+    *,
     trunk_height_m: float | None = None,
     fruit_radius_m: float | None = None,
     height_m: float | None = None,
@@ -121,21 +153,12 @@ def build_orchard(
     sphere_subdivisions: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Orchard:
-    """Rows x trees of fruit trees on a ground plane.
+    """The layout's rows of fruit trees on a ground plane, grown from `seed`.
 
-    species: one preset (name or Species) or a list, given to trees in turn by tree id (mixed rows).
-    jitter_m: each trunk moves by up to this much in x and y (uniform). trunk_height_m, fruit_radius_m,
-    height_m, fruit_count, leaf_density, fruit_height_beta (Beta a, b over relative crown height):
-    override the preset's values when given.
+    trunk_height_m, fruit_radius_m, height_m, fruit_count, leaf_density, fruit_height_beta (Beta a, b
+    over relative crown height): override the preset's values when given.
     progress(done, total) is called after each tree. sphere_subdivisions: fruit mesh level (species rule).
     """
-    if int(rows) != rows or rows < 1 or int(trees_per_row) != trees_per_row or trees_per_row < 1:
-        raise ValueError(
-            f"build_orchard: rows and trees_per_row must be integers >= 1, got {rows}, {trees_per_row}"
-        )
-    _check("tree_spacing_m", tree_spacing_m, 0.0)
-    _check("row_spacing_m", row_spacing_m, 0.0)
-    _check("jitter_m", jitter_m, 0.0, strict=False)
     if trunk_height_m is not None:
         _check("trunk_height_m", trunk_height_m, 0.0, strict=False)
     if fruit_radius_m is not None:
@@ -146,9 +169,6 @@ def build_orchard(
         _check("fruit_count", fruit_count, 0.0, strict=False)
     if leaf_density is not None:
         _check("leaf_density", leaf_density, 0.0, strict=False)
-    names = [species] if isinstance(species, str | Species) else list(species)
-    if not names:
-        raise ValueError("build_orchard: species must name at least one preset")
     presets = [
         get_species(s).with_overrides(
             trunk_height_m=trunk_height_m,
@@ -158,7 +178,7 @@ def build_orchard(
             leaf_density=leaf_density,
             fruit_height_beta=fruit_height_beta,
         )
-        for s in names
+        for s in layout.species_names
     ]
     for sp in presets:
         if sp.trunk_height_m >= sp.height_m:
@@ -177,27 +197,23 @@ def build_orchard(
         "trunk_height_m": [p.trunk_height_m for p in presets],
         "fruit_radius_m": [p.fruit.radius_m for p in presets],
     }
-    grid = (rows, trees_per_row, tree_spacing_m, row_spacing_m, seed, jitter_m, ground_margin_m)
-    return lay_out(grow, "weberpenn", *grid, meta=extra, progress=progress)
+    return lay_out(grow, "weberpenn", layout, seed, ground_margin_m, meta=extra, progress=progress)
 
 
 def lay_out(
     grow: Callable[[int, np.random.Generator], tuple[TreeWithFruit, str]],
     generator: str,
-    rows: int,
-    trees_per_row: int,
-    tree_spacing_m: float,
-    row_spacing_m: float,
+    layout: OrchardLayout,
     seed: int,
-    jitter_m: float,
     ground_margin_m: float,
     meta: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Orchard:
-    """The orchard's grid (module docstring) on a ground plane, each tree from `grow(tree_id, rng)`
+    """The layout's grid (module docstring) on a ground plane, each tree from `grow(tree_id, rng)`
     -> (tree, species name), where rng is the tree's own generator after its jitter was drawn.
     `meta` adds the generator's own keys to the layout's."""
-    rows, trees_per_row = int(rows), int(trees_per_row)
+    rows, trees_per_row = layout.rows, layout.trees_per_row
+    tree_spacing_m, row_spacing_m, jitter_m = layout.tree_spacing_m, layout.row_spacing_m, layout.jitter_m
     total = rows * trees_per_row
     parts: list[Orchard] = []
     next_fruit = 0
@@ -250,11 +266,8 @@ def lay_out(
 def build_small_tree(seed: int = 0, species: str = "walnut", fruit_count: int | None = 30) -> Orchard:
     """One small, fast tree (about 2.5 m, under 0.3 s) on a ground plane, for tests of other parts."""
     return build_orchard(
-        1,
-        1,
-        species=species,
-        seed=seed,
-        jitter_m=0.0,
+        OrchardLayout(species=species, jitter_m=0.0),
+        seed,
         height_m=2.5,
         trunk_height_m=0.6,
         fruit_count=fruit_count,

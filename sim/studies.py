@@ -29,6 +29,7 @@ from runtime import derive_rng
 from sim import paths
 from sim.cameras import make_rig
 from sim.orchard import Orchard, TreeInfo
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.visibility import ViewSet, VisibilityScene
 
 STRATEGIES = ("through_canopy", "over_canopy", "ground")
@@ -47,11 +48,9 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class OrchardConfig:
-    species: str = "walnut"
-    rows: int = 2
-    trees_per_row: int = 5
-    row_spacing_m: float = 10.0
-    tree_spacing_m: float = 5.0
+    """A study block's orchard: the layout, and how its trees are grown (each block with its own seed)."""
+
+    layout: OrchardLayout = OrchardLayout(rows=2, trees_per_row=5, row_spacing_m=10.0, tree_spacing_m=5.0)
     helios: bool = False
     helios_age_days: float | None = None  # Helios PlantArchitecture age; None = the model's default
     overrides: dict = field(default_factory=dict)  # passed to build_orchard (height_m, leaf_density, ...)
@@ -71,7 +70,9 @@ class StrategiesConfig:
 
 @dataclass(frozen=True)
 class HeightsConfig:
-    orchard: OrchardConfig = OrchardConfig(row_spacing_m=7.6, tree_spacing_m=7.3)
+    orchard: OrchardConfig = OrchardConfig(
+        OrchardLayout(rows=2, trees_per_row=5, row_spacing_m=7.6, tree_spacing_m=7.3)
+    )
     camera: CameraConfig = CameraConfig()
     seed: int = 0
     blocks: int = 10
@@ -88,21 +89,11 @@ def block_seed(seed: int, block: int) -> int:
 
 def build_block(cfg: OrchardConfig, seed: int) -> Orchard:
     """One block's orchard: built-in Weber-Penn trees, or Helios trees with `cfg.helios`."""
-    kw = dict(
-        rows=cfg.rows,
-        trees_per_row=cfg.trees_per_row,
-        tree_spacing_m=cfg.tree_spacing_m,
-        row_spacing_m=cfg.row_spacing_m,
-        species=cfg.species,
-        seed=seed,
-    )
     if cfg.helios:
         from sim.helios import build_helios_orchard
 
-        return build_helios_orchard(**kw, age_days=cfg.helios_age_days, **cfg.overrides)
-    from sim.orchard_gen import build_orchard
-
-    return build_orchard(**kw, **cfg.overrides)
+        return build_helios_orchard(cfg.layout, seed, age_days=cfg.helios_age_days, **cfg.overrides)
+    return build_orchard(cfg.layout, seed, **cfg.overrides)
 
 
 def _threads() -> int:

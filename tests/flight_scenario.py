@@ -3,8 +3,13 @@
 import functools
 
 from canopy.flight import FlightOptions, run_flight
+from sim.orchard_gen import OrchardLayout
 
-SHORT_ROW = dict(rows=2, trees_per_row=2, tree_spacing_m=5.0, row_spacing_m=6.0, height_m=2.0, obstacles=1)
+SHORT_ROW = dict(
+    layout=OrchardLayout(rows=2, trees_per_row=2, tree_spacing_m=5.0, row_spacing_m=6.0),
+    height_m=2.0,
+    obstacles=1,
+)
 
 
 @functools.cache

@@ -17,7 +17,7 @@ from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeR
 from actors.reconstruction.score import FruitTable
 from sim.cameras import make_rig
 from sim.orchard import PART_FRUIT, Orchard
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.paths import body_poses
 from sim.render import Renderer
 
@@ -127,7 +127,7 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
     `n_fruit` that a coarse pass sees from several poses and that do not touch each other.
     """
     orch = build_orchard(
-        1, 1, species="orange", seed=seed, jitter_m=0.0, height_m=2.5, trunk_height_m=0.6,
+        OrchardLayout(species="orange", jitter_m=0.0), seed, height_m=2.5, trunk_height_m=0.6,
         fruit_count=3 * n_fruit, leaf_density=0.15, ground_margin_m=3.0,
     )  # fmt: skip
     pts, yaw = side_passes((-1.2, 1.2), 0.0, offset_m, z_m, 0.3)
@@ -152,7 +152,8 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
 def row_of_five_flight(seed: int, width: int, height: int, step_m: float, render_images: bool = False):
     """Issue 6 (b)'s scene: a row of 5 orange trees, the out-bound pass through the canopy beside them."""
     orch = build_orchard(
-        1, 5, tree_spacing_m=2.6, species="orange", seed=seed, jitter_m=0.2, height_m=2.5, trunk_height_m=0.6,
+        OrchardLayout(species="orange", trees_per_row=5, tree_spacing_m=2.6, jitter_m=0.2), seed,
+        height_m=2.5, trunk_height_m=0.6,
         fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
     )  # fmt: skip
     xs = [t.trunk_xy[0] for t in orch.trees]

@@ -11,6 +11,7 @@ from test_orchard import check_ids  # noqa: E402  (pytest puts tests/ on sys.pat
 
 from sim.helios import HELIOS_MODELS, build_helios_orchard, build_helios_tree  # noqa: E402
 from sim.orchard import ARRAYS, PART_BRANCH, PART_FRUIT, PART_GROUND, PART_LEAF, PART_TRUNK, Orchard  # noqa: E402
+from sim.orchard_gen import OrchardLayout  # noqa: E402
 
 YOUNG_DAYS = 550  # a walnut this young builds in about 1.5 s and already carries some fruit
 
@@ -31,7 +32,7 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def small_walnut(cache):
-    return build_helios_orchard(1, 1, species="walnut", seed=11, age_days=YOUNG_DAYS, jitter_m=0.0)
+    return build_helios_orchard(OrchardLayout(species="walnut", jitter_m=0.0), 11, age_days=YOUNG_DAYS)
 
 
 def test_helios_walnut_parts_ids_and_fruit_table(small_walnut):
@@ -55,7 +56,7 @@ def test_helios_walnut_parts_ids_and_fruit_table(small_walnut):
 def test_helios_tree_is_cached_and_deterministic(small_walnut, cache):
     files = list((cache / "helios").glob("*.npz"))
     assert len(files) == 1
-    again = build_helios_orchard(1, 1, species="walnut", seed=11, age_days=YOUNG_DAYS, jitter_m=0.0)
+    again = build_helios_orchard(OrchardLayout(species="walnut", jitter_m=0.0), 11, age_days=YOUNG_DAYS)
     for name in ARRAYS:
         assert np.array_equal(getattr(again, name), getattr(small_walnut, name)), name
     # regrown without the cache, Helios gives the same tree for the same seed
@@ -79,9 +80,9 @@ def test_helios_orchard_npz_round_trip(small_walnut, tmp_path):
 
 def test_helios_bad_values():
     with pytest.raises(ValueError, match="unknown species"):
-        build_helios_orchard(species="pear")
+        build_helios_orchard(OrchardLayout(species="pear"))
     with pytest.raises(ValueError, match="tree_spacing_m"):
-        build_helios_orchard(tree_spacing_m=0)
+        OrchardLayout(tree_spacing_m=0)
     with pytest.raises(ValueError, match="trunk height"):
         build_helios_tree("olive", 1, trunk_height_m=1.0)
     assert {"walnut", "almond", "apple", "olive", "orange"} <= set(HELIOS_MODELS)

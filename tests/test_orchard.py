@@ -10,15 +10,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sim.orchard import ARRAYS, PART_BRANCH, PART_FRUIT, PART_GROUND, PART_LEAF, PART_TRUNK, Orchard
-from sim.orchard_gen import build_orchard, build_small_tree
+from sim.orchard_gen import OrchardLayout, build_orchard, build_small_tree
 from sim.species import SPECIES, FruitRule, place_fruit
 from sim.weberpenn import WeberPennParams, build_tree, shape_ratio
 
 
 def _small(seed=0, **kw):
-    args = dict(rows=1, trees_per_row=2, seed=seed, height_m=2.5, trunk_height_m=0.6, leaf_density=0.3)
+    args = dict(height_m=2.5, trunk_height_m=0.6, leaf_density=0.3)
     args.update(kw)
-    return build_orchard(**args)
+    return build_orchard(OrchardLayout(trees_per_row=2), seed, **args)
 
 
 def check_ids(o: Orchard, sphere_rtol: float = 1e-6) -> None:
@@ -67,9 +67,8 @@ def test_npz_round_trip_keeps_arrays(tmp_path):
 
 
 def test_ids_consistent_in_a_mixed_orchard():
-    o = build_orchard(
-        2, 2, species=["walnut", "orange"], seed=3, height_m=2.5, leaf_density=0.2, fruit_count=25
-    )
+    layout = OrchardLayout(species=["walnut", "orange"], rows=2, trees_per_row=2)
+    o = build_orchard(layout, 3, height_m=2.5, leaf_density=0.2, fruit_count=25)
     check_ids(o)
     assert [t.species for t in o.trees] == ["walnut", "orange", "walnut", "orange"]
     assert [(t.row, t.index) for t in o.trees] == [(0, 0), (0, 1), (1, 0), (1, 1)]
@@ -80,12 +79,8 @@ def test_ids_consistent_in_a_mixed_orchard():
 
 def test_layout_rows_along_x_spaced_along_y():
     o = build_orchard(
-        3,
-        4,
-        tree_spacing_m=5.0,
-        row_spacing_m=7.0,
-        jitter_m=0.3,
-        seed=2,
+        OrchardLayout(rows=3, trees_per_row=4, tree_spacing_m=5.0, row_spacing_m=7.0, jitter_m=0.3),
+        2,
         height_m=2.0,
         leaf_density=0.1,
         fruit_count=3,
@@ -105,7 +100,7 @@ def test_layout_rows_along_x_spaced_along_y():
 
 @pytest.mark.parametrize("name", sorted(SPECIES))
 def test_species_presets_sizes_and_parts(name):
-    o = build_orchard(1, 1, species=name, seed=5)
+    o = build_orchard(OrchardLayout(species=name), 5)
     sp = SPECIES[name]
     parts = np.bincount(o.face_part, minlength=5)
     assert all(parts[p] > 0 for p in (PART_GROUND, PART_TRUNK, PART_BRANCH, PART_LEAF, PART_FRUIT))
@@ -124,7 +119,7 @@ def test_species_presets_sizes_and_parts(name):
 
 def test_walnut_5m_has_100k_to_300k_triangles():
     for seed in (0, 1, 2):
-        o = build_orchard(1, 1, species="walnut", seed=seed)
+        o = build_orchard(OrchardLayout(species="walnut"), seed)
         assert 100_000 <= o.n_faces <= 300_000
         assert 4.7 <= o.vertices[:, 2].max() <= 5.3
         lo, hi = o.fruit_center.min(0), o.fruit_center.max(0)
@@ -134,7 +129,9 @@ def test_walnut_5m_has_100k_to_300k_triangles():
 
 
 def test_overrides_trunk_height_and_fruit_radius():
-    o = build_orchard(1, 1, seed=4, trunk_height_m=2.0, fruit_radius_m=0.05, fruit_count=40, leaf_density=0.3)
+    o = build_orchard(
+        OrchardLayout(), 4, trunk_height_m=2.0, fruit_radius_m=0.05, fruit_count=40, leaf_density=0.3
+    )
     low_branch = o.vertices[np.unique(o.faces[o.face_part == PART_BRANCH])][:, 2].min()
     assert abs(low_branch - 2.0) < 0.15
     assert np.isclose(np.median(o.fruit_radius), 0.05, rtol=0.1)
@@ -163,12 +160,12 @@ def test_fruit_height_skew_follows_the_beta_rule():
 
 
 def test_orchard_fruit_skew_moves_fruit_up_or_down():
-    kw = dict(rows=1, trees_per_row=1, seed=9, leaf_density=0.5, fruit_count=120)
-    up = build_orchard(**kw, fruit_height_beta=(5, 1)).fruit_center[:, 2]
-    down = build_orchard(**kw, fruit_height_beta=(1, 5)).fruit_center[:, 2]
+    kw = dict(leaf_density=0.5, fruit_count=120)
+    up = build_orchard(OrchardLayout(), 9, **kw, fruit_height_beta=(5, 1)).fruit_center[:, 2]
+    down = build_orchard(OrchardLayout(), 9, **kw, fruit_height_beta=(1, 5)).fruit_center[:, 2]
     assert np.median(up) > np.median(down) + 1.0  # in a 5 m walnut with a 3.8 m crown
     with pytest.raises(ValueError, match="fruit_height_beta"):
-        build_orchard(1, 1, fruit_height_beta=(0, 1))
+        build_orchard(OrchardLayout(), fruit_height_beta=(0, 1))
 
 
 def test_shape_ratio_known_values():
@@ -193,13 +190,21 @@ def test_tree_is_deterministic_and_stems_follow_branch_counts():
 
 def test_bad_values_name_the_field():
     with pytest.raises(ValueError, match="tree_spacing_m"):
-        build_orchard(1, 1, tree_spacing_m=0)
+        OrchardLayout(tree_spacing_m=0)
+    with pytest.raises(ValueError, match="row_spacing_m"):
+        OrchardLayout(row_spacing_m=float("nan"))
     with pytest.raises(ValueError, match="rows"):
-        build_orchard(0, 1)
+        OrchardLayout(rows=0)
+    with pytest.raises(ValueError, match="trees_per_row"):
+        OrchardLayout(trees_per_row=1.5)
+    with pytest.raises(ValueError, match="jitter_m"):
+        OrchardLayout(jitter_m=-0.1)
+    with pytest.raises(ValueError, match="species"):
+        OrchardLayout(species=[])
     with pytest.raises(ValueError, match="unknown species"):
-        build_orchard(1, 1, species="pear")
+        build_orchard(OrchardLayout(species="pear"))
     with pytest.raises(ValueError, match="trunk_height_m"):
-        build_orchard(1, 1, trunk_height_m=9.0)
+        build_orchard(OrchardLayout(), trunk_height_m=9.0)
 
 
 def test_ply_round_trip_through_trimesh(tmp_path):
@@ -246,14 +251,17 @@ def test_small_tree_helper_is_small():
     jitter=st.floats(0.0, 0.5),
 )
 def test_property_ids_and_bounds(rows, per_row, spacing, seed, species, jitter):
-    o = build_orchard(
-        rows,
-        per_row,
+    layout = OrchardLayout(
+        species=species,
+        rows=rows,
+        trees_per_row=per_row,
         tree_spacing_m=spacing,
         row_spacing_m=spacing + 1,
-        species=species,
-        seed=seed,
         jitter_m=jitter,
+    )
+    o = build_orchard(
+        layout,
+        seed,
         height_m=2.0,
         trunk_height_m=0.5,
         leaf_density=0.05,
@@ -292,7 +300,7 @@ def test_cli_writes_files_and_rejects_bad_values(tmp_path, capsys):
     for name in ("orchard.npz", "fruits.csv", "orchard.ply", "top.png", "orchard.json"):
         assert (out / name).stat().st_size > 0
     o = Orchard.load_npz(out / "orchard.npz")
-    ref = build_orchard(1, 2, species=["apple", "almond"], seed=3)
+    ref = build_orchard(OrchardLayout(species=["apple", "almond"], trees_per_row=2), 3)
     for name in ARRAYS:
         assert np.array_equal(getattr(o, name), getattr(ref, name)), name
     assert main(["orchard", "--out", str(out), "--row-spacing", "-1"]) == 2

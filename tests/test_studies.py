@@ -9,13 +9,15 @@ import pytest
 from actors.mission import Mission
 from sim import paths, studies
 from sim.cameras import make_rig
+from sim.orchard_gen import OrchardLayout
 from sim.visibility import ViewSet, VisibilityScene, analyse
 
 SMALL = {"height_m": 2.5, "trunk_height_m": 0.6, "leaf_density": 0.4, "fruit_count": 30}
 
 
 def _heights_cfg(**kw):
-    o = studies.OrchardConfig(row_spacing_m=5.0, tree_spacing_m=4.0, trees_per_row=1, overrides=SMALL)
+    layout = OrchardLayout(rows=2, trees_per_row=1, row_spacing_m=5.0, tree_spacing_m=4.0)
+    o = studies.OrchardConfig(layout, overrides=SMALL)
     args = dict(orchard=o, seed=5, blocks=2, step_m=1.0, heights_m=(1.0, 2.0, 3.0, 5.0))
     args.update(kw)
     return studies.HeightsConfig(**args)
@@ -107,9 +109,10 @@ def test_strategies_study_from_the_command_line(tmp_path):
     assert set(summary) == {"through_canopy", "over_canopy", "ground"}
     assert all(0.0 <= f <= 1.0 for f in summary.values())
     details = json.loads((out / "details.json").read_text())
-    assert details["config"]["step_m"] == 1.0 and details["config"]["orchard"]["trees_per_row"] == 1
+    assert details["config"]["step_m"] == 1.0 and details["config"]["orchard"]["layout"]["trees_per_row"] == 1
     # the summary is the fraction an independent analysis of the same path finds
-    cfg = studies.StrategiesConfig(orchard=studies.OrchardConfig(trees_per_row=1), seed=3, step_m=1.0)
+    layout = OrchardLayout(rows=2, trees_per_row=1, row_spacing_m=10.0, tree_spacing_m=5.0)  # as the CLI's
+    cfg = studies.StrategiesConfig(orchard=studies.OrchardConfig(layout), seed=3, step_m=1.0)
     orchard = studies.build_block(cfg.orchard, studies.block_seed(3, 0))
     with VisibilityScene(orchard) as scene:
         for name, rig, path in (("through_canopy", "side_pair", paths.through_canopy), ("over_canopy", "down",

@@ -10,7 +10,7 @@ from actors.frames import quat_from_matrix
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
 from sim.imu import ImuConfig, ImuModel, ImuNoise
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Renderer
 from sim.truth import TrueState
 
@@ -72,7 +72,8 @@ class Motion:
 
 
 def make_flight(seed=0, duration_s=8.0, noise=True, image_hz=15.0, imu_hz=400.0, width=320, height=240):
-    orchard = build_orchard(rows=2, trees_per_row=5, seed=seed, tree_spacing_m=5.0, row_spacing_m=6.0)
+    layout = OrchardLayout(rows=2, trees_per_row=5, tree_spacing_m=5.0, row_spacing_m=6.0)
+    orchard = build_orchard(layout, seed)
     renderer = Renderer(orchard, seed=seed)
     motion = Motion(start=np.array([-1.0, 3.0, 2.0]))
     intr = CameraIntrinsics.from_fov(width, height, 87.0, 58.0)

@@ -13,14 +13,15 @@ from actors.estimator.zupt import ZuptConfig
 from actors.messages import CameraIntrinsics
 from canopy.bench import BenchResult
 from canopy.bench.planner import body_from_camera
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Renderer
 
 BODY_FROM_CAMERA = body_from_camera()  # the forward mount the planner bench uses too
 
 
 def _frames(n: int, intr: CameraIntrinsics):
-    orchard = build_orchard(rows=2, trees_per_row=3, tree_spacing_m=5.0, row_spacing_m=6.0, seed=0)
+    layout = OrchardLayout(rows=2, trees_per_row=3, tree_spacing_m=5.0, row_spacing_m=6.0)
+    orchard = build_orchard(layout, seed=0)
     renderer = Renderer(orchard, seed=0)
     out = []
     for k in range(n):

@@ -18,7 +18,7 @@ from actors.messages import DepthFrame, FruitTruth, ImuSample, RgbFrame, StereoF
 from canopy.bench import BenchResult
 from runtime import Actor, Graph, Input, SimClock
 from sim.cameras import mount
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Renderer
 from sim.sensor_actors import CameraStream, SensorSuite, sensor_actors, world_from_body
 from sim.truth import TrueState
@@ -118,7 +118,7 @@ def _time(fn, n: int, cpu: dict | None = None, key: str = "") -> float:
 def run(quick: bool = False) -> BenchResult:
     rows, per_row = (2, 2) if quick else (2, 4)
     t0 = time.perf_counter()
-    orchard = build_orchard(rows, per_row, species=SPECIES, seed=0)
+    orchard = build_orchard(OrchardLayout(species=tuple(SPECIES), rows=rows, trees_per_row=per_row), seed=0)
     gen_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     renderer = Renderer(orchard, seed=0)

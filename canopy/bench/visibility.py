@@ -22,10 +22,11 @@ def _best(fn, repeats: int) -> float:
 
 
 def _orchard(n_trees: int, seed: int = 0):
-    from sim.orchard_gen import build_orchard
+    from sim.orchard_gen import OrchardLayout, build_orchard
 
     rows = 1 if n_trees == 1 else 2
-    return build_orchard(rows, n_trees // rows, tree_spacing_m=5.0, row_spacing_m=10.0, seed=seed)
+    layout = OrchardLayout(rows=rows, trees_per_row=n_trees // rows, tree_spacing_m=5.0, row_spacing_m=10.0)
+    return build_orchard(layout, seed)
 
 
 def _views(orchard, step_m: float):

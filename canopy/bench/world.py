@@ -73,10 +73,10 @@ def _flight(duration_s: float, index: CollisionIndex | None, start) -> tuple[flo
 
 
 def run(quick: bool = False) -> BenchResult:
-    from sim.orchard_gen import build_orchard
+    from sim.orchard_gen import OrchardLayout, build_orchard
 
     steps = _physics_steps_per_s(5_000 if quick else 30_000)
-    orchard = build_orchard(rows=2, trees_per_row=2 if quick else 3, seed=1, species="walnut")
+    orchard = build_orchard(OrchardLayout(species="walnut", rows=2, trees_per_row=2 if quick else 3), seed=1)
     t0 = time.perf_counter()
     index = CollisionIndex.from_orchard(orchard)
     build_s = time.perf_counter() - t0

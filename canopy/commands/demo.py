@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
@@ -66,7 +67,6 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError(f"--mqtt: {exc}") from None
     kw = dict(
         seed=args.seed,
-        species=args.species,
         detector=args.detector,
         model=str(args.model) if args.model else None,
         conf_threshold=args.conf,
@@ -75,6 +75,7 @@ def main(args: argparse.Namespace) -> int:
         estimator="truth" if args.truth_estimator else "vio",
     )
     cfg = DemoConfig.quick_config(**kw) if args.quick else DemoConfig(**kw)
+    cfg = replace(cfg, layout=replace(cfg.layout, species=args.species))
     summary = run_demo(cfg, args.out)
     fl, ct = summary["flight"], summary["count"]
     t = summary["timings_s"]["total"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
@@ -46,11 +47,15 @@ def main(args: argparse.Namespace) -> int:
     if args.mission is not None and not args.mission.exists():
         raise UsageError(f"--mission {args.mission} does not exist")
     args.out.mkdir(parents=True, exist_ok=True)
+    try:  # the spacings stay FlightOptions' own
+        layout = replace(
+            FlightOptions().layout, species=args.species, rows=args.rows, trees_per_row=args.trees_per_row
+        )
+    except ValueError as exc:
+        raise UsageError(f"--species/--rows/--trees-per-row: {exc}") from None
     opts = FlightOptions(
         seed=args.seed,
-        species=args.species,
-        rows=args.rows,
-        trees_per_row=args.trees_per_row,
+        layout=layout,
         height_m=args.height,
         rig=args.rig,
         mission=str(args.mission) if args.mission else None,

@@ -61,7 +61,7 @@ def _species_list(text: str, helios: bool) -> list[str]:
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from sim.orchard_gen import build_orchard
+    from sim.orchard_gen import OrchardLayout, build_orchard
 
     names = _species_list(args.species, args.helios)
     for name, value, low in (("--rows", args.rows, 1), ("--trees-per-row", args.trees_per_row, 1)):
@@ -77,31 +77,31 @@ def main(args: argparse.Namespace) -> int:
     if args.trunk_height is not None and args.trunk_height < 0:
         raise UsageError(f"--trunk-height must be >= 0 m, got {args.trunk_height}")
     total = args.rows * args.trees_per_row
-    common = dict(
-        rows=args.rows,
-        trees_per_row=args.trees_per_row,
-        tree_spacing_m=args.tree_spacing,
-        row_spacing_m=args.row_spacing,
-        species=names,
-        seed=args.seed,
-        jitter_m=args.jitter,
-        trunk_height_m=args.trunk_height,
-        fruit_radius_m=args.fruit_radius,
-    )
+    trees = dict(trunk_height_m=args.trunk_height, fruit_radius_m=args.fruit_radius)
     with tqdm(total=total, desc="trees", unit="tree", disable=total < 2) as bar:
 
         def progress(done: int, _total: int) -> None:
             bar.update(done - bar.n)
 
         try:
+            layout = OrchardLayout(
+                species=names,
+                rows=args.rows,
+                trees_per_row=args.trees_per_row,
+                tree_spacing_m=args.tree_spacing,
+                row_spacing_m=args.row_spacing,
+                jitter_m=args.jitter,
+            )
             if args.helios:
                 from sim.helios import build_helios_orchard
 
-                orchard = build_helios_orchard(**common, age_days=args.helios_age, progress=progress)
+                orchard = build_helios_orchard(
+                    layout, args.seed, age_days=args.helios_age, progress=progress, **trees
+                )
             else:
                 if args.helios_age is not None:
                     raise UsageError("--helios-age needs --helios")
-                orchard = build_orchard(**common, progress=progress)
+                orchard = build_orchard(layout, args.seed, progress=progress, **trees)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         except ImportError as exc:

@@ -106,6 +106,7 @@ def _species(text: str, helios: bool) -> str | list[str]:
 
 
 def _configs(args):
+    from sim.orchard_gen import OrchardLayout
     from sim.studies import CameraConfig, OrchardConfig
 
     for name, v, lo in (
@@ -130,15 +131,14 @@ def _configs(args):
         raise UsageError(f"--step must be > 0 m, got {step}")
     if args.dask and args.workers > 1:
         raise UsageError("--dask and --workers: choose one (the Dask cluster has its own workers)")
-    orchard = OrchardConfig(
+    layout = OrchardLayout(
         species=_species(args.species, args.helios),
         rows=args.rows,
         trees_per_row=tpr,
         row_spacing_m=args.row_spacing,
         tree_spacing_m=args.tree_spacing,
-        helios=args.helios,
-        helios_age_days=args.helios_age,
     )
+    orchard = OrchardConfig(layout, helios=args.helios, helios_age_days=args.helios_age)
     camera = CameraConfig(hfov_deg=args.hfov, vfov_deg=args.vfov, max_depth_m=args.max_depth)
     blocks = min(args.blocks, 2) if args.quick and args.blocks == args._blocks_default else args.blocks
     return orchard, camera, blocks, step
