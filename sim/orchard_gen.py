@@ -42,7 +42,8 @@ class OrchardLayout:
             raise ValueError("orchard layout: species must name at least one preset")
         for name in ("rows", "trees_per_row"):
             v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < 1:
+            whole = isinstance(v, int | float | np.integer | np.floating) and np.isfinite(v) and int(v) == v
+            if isinstance(v, bool) or not whole or v < 1:
                 raise ValueError(f"orchard layout: {name} must be an integer >= 1, got {v}")
             object.__setattr__(self, name, int(v))
         _check("tree_spacing_m", self.tree_spacing_m, 0.0, where="orchard layout")

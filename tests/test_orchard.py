@@ -6,7 +6,7 @@ import csv
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from sim.orchard import ARRAYS, PART_BRANCH, PART_FRUIT, PART_GROUND, PART_LEAF, PART_TRUNK, Orchard
@@ -205,6 +205,33 @@ def test_bad_values_name_the_field():
         build_orchard(OrchardLayout(species="pear"))
     with pytest.raises(ValueError, match="trunk_height_m"):
         build_orchard(OrchardLayout(), trunk_height_m=9.0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    field=st.sampled_from(["rows", "trees_per_row", "tree_spacing_m", "row_spacing_m", "jitter_m"]),
+    value=st.one_of(st.integers(-3, 3), st.floats(allow_nan=True, allow_infinity=True)),
+)
+@example(field="rows", value=float("inf"))
+@example(field="trees_per_row", value=float("nan"))
+@example(field="rows", value=2.0)
+def test_property_layout_accepts_exactly_its_valid_values(field, value):
+    """The layout's own rule, restated: counts are integers >= 1, spacings finite > 0, jitter finite >= 0."""
+    if field in ("rows", "trees_per_row"):
+        valid = float(value) == int(value) and value >= 1 if np.isfinite(value) else False
+    else:
+        valid = bool(np.isfinite(value) and (value >= 0 if field == "jitter_m" else value > 0))
+    if valid:
+        assert getattr(OrchardLayout(**{field: value}), field) == value
+    else:
+        with pytest.raises(ValueError, match=field):
+            OrchardLayout(**{field: value})
+
+
+def test_layout_takes_a_species_list_as_a_tuple():
+    layout = OrchardLayout(species=["apple", "almond"])
+    assert layout.species == ("apple", "almond") and layout.species_names == ["apple", "almond"]
+    assert OrchardLayout(species="apple").species_names == ["apple"]
 
 
 def test_ply_round_trip_through_trimesh(tmp_path):
