@@ -52,7 +52,7 @@ def main(args: argparse.Namespace) -> int:
             FlightOptions().layout, species=args.species, rows=args.rows, trees_per_row=args.trees_per_row
         )
     except ValueError as exc:
-        raise UsageError(f"--species/--rows/--trees-per-row: {exc}") from None
+        raise UsageError(f"--rows/--trees-per-row: {exc}") from None
     opts = FlightOptions(
         seed=args.seed,
         layout=layout,

@@ -70,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
     for name, value in (("--tree-spacing", args.tree_spacing), ("--row-spacing", args.row_spacing)):
         if not value > 0:
             raise UsageError(f"{name} must be > 0 m, got {value}")
-    if args.jitter < 0:
+    if not args.jitter >= 0:
         raise UsageError(f"--jitter must be >= 0 m, got {args.jitter}")
     if args.fruit_radius is not None and not args.fruit_radius > 0:
         raise UsageError(f"--fruit-radius must be > 0 m, got {args.fruit_radius}")
