@@ -5,7 +5,8 @@ every live track (tracked and lost) on IoU fused with the detection score; the w
 `low_thresh`) are then matched to the tracked tracks still unmatched, which is what keeps a track alive
 through occlusion and motion blur, while weak clutter never starts a track. Track motion is a
 constant-velocity Kalman filter on (cx, cy, aspect, h) with noise proportional to the box height.
-Assignment is Hungarian (scipy's linear_sum_assignment) with a gate on the cost.
+Assignment is ByteTrack's: the matching that minimises the sum of (cost - threshold) over its pairs
+(scipy's linear_sum_assignment on an augmented matrix).
 """
 
 from __future__ import annotations
@@ -114,13 +115,25 @@ def nested_duplicates(boxes: np.ndarray, scores: np.ndarray, share: float) -> np
 
 
 def assign(cost: np.ndarray, thresh: float) -> tuple[list[tuple[int, int]], list[int], list[int]]:
-    """Minimum-cost one-to-one matching; pairs costing more than `thresh` are not allowed."""
+    """One-to-one matching minimising the sum of (cost - thresh) over the chosen pairs, ByteTrack's
+    objective (lapjv with `cost_limit`): a pair costing `thresh` or more is never taken, and one
+    confident pair beats two marginal ones, where a plain Hungarian would take as many pairs as it can.
+
+    Solved exactly on the square matrix [[C, R], [K, 0]]: R (rows x rows) and K (cols x cols) are
+    thresh / 2 on the diagonal and forbidden elsewhere, so leaving a row and a column unmatched costs
+    thresh and matching them costs their c.
+    """
+    cost = np.asarray(cost, dtype=np.float64)
     n, m = cost.shape
     if n == 0 or m == 0:
         return [], list(range(n)), list(range(m))
-    gated = np.where(cost <= thresh, cost, thresh + 1e6)
-    rows, cols = linear_sum_assignment(gated)
-    pairs = [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] <= thresh]
+    big = np.full((n + m, n + m), np.inf)
+    big[:n, :m] = np.where(cost < thresh, cost, np.inf)  # NaN compares False: forbidden too
+    big[n:, m:] = 0.0
+    big[np.arange(n), m + np.arange(n)] = thresh / 2.0
+    big[n + np.arange(m), np.arange(m)] = thresh / 2.0
+    rows, cols = linear_sum_assignment(big)
+    pairs = [(int(r), int(c)) for r, c in zip(rows, cols) if r < n and c < m]
     used_r = {r for r, _ in pairs}
     used_c = {c for _, c in pairs}
     return pairs, [r for r in range(n) if r not in used_r], [c for c in range(m) if c not in used_c]
