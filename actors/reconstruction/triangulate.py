@@ -1,11 +1,13 @@
-"""Fruit tracks to 3-D landmarks with COLMAP (pycolmap): known poses, or incremental mapping without.
+"""Fruit tracks to 3-D landmarks: known poses (pycolmap, or OpenCV and scipy), or COLMAP's incremental
+mapping without.
 
-Each frame is a COLMAP image whose keypoints are the centres of the fruit boxes tracked in it; a
-fruit track (one camera's track id) is a COLMAP feature track across frames. With poses from the
-odometry, each track is triangulated by pycolmap's RANSAC multi-view triangulation, then bundle
-adjustment refines the points with poses and intrinsics held (or the poses refined too). Without
-poses, matches between frames that share track ids go into a COLMAP database and incremental mapping
-recovers poses and points (up to an unknown scale).
+Each frame is an image whose keypoints are the centres of the fruit boxes tracked in it; a fruit track
+(one camera's track id) is a feature track across frames. With poses from the odometry, each track is
+triangulated by a RANSAC multi-view triangulation, then bundle adjustment refines the points with
+poses and intrinsics held (or the poses refined too, pycolmap only). The two known-pose backends share
+every step but those two: pycolmap's own, or known_poses_cv.py's (which runs where pycolmap has no
+wheel, as on the vehicle). Without poses, matches between frames that share track ids go into a COLMAP
+database and incremental mapping recovers poses and points (up to an unknown scale).
 
 Pixel conventions: boxes are continuous pixel coordinates (pixel column i spans [i, i+1)), as COLMAP
 uses; `CameraIntrinsics` follows OpenCV (pixel centres at integers), so COLMAP's principal point is
@@ -14,13 +16,25 @@ uses; `CameraIntrinsics` follows OpenCV (pixel centres at integers), so COLMAP's
 
 from __future__ import annotations
 
+import importlib.util
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from actors.messages import CameraIntrinsics
+from actors.reconstruction.known_poses_cv import (
+    CvViews,
+    Obs,
+    PointModel,
+    RansacOptions,
+    colmap_camera_params,
+    ransac_triangulate,
+    refine_point,
+)
+
+BACKENDS = ("auto", "pycolmap", "opencv")
 
 
 @dataclass(frozen=True)
@@ -50,6 +64,15 @@ class TriangulationConfig:
     # (ideal boxes at 256 x 192, row of 5, seed 0: -7.1% instead of within 5%).
     prior_min_observations: int = 2
     reproj_sigma_px: float = 1.0  # box-centre noise in the prior-weighted solve
+    backend: str = (
+        "auto"  # known poses: "pycolmap", "opencv" (OpenCV and scipy), "auto" (pycolmap if installed)
+    )
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(
+                f"triangulation config: backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -73,8 +96,8 @@ class Landmarks:
     n_obs: np.ndarray  # (L,) inlier observations
     reproj_error_px: np.ndarray  # (L,)
     tri_angle_deg: np.ndarray  # (L,)
-    reconstruction: object = None  # pycolmap.Reconstruction
-    point_ids: list[int] = field(default_factory=list)  # COLMAP point3D id of each landmark
+    reconstruction: object = None  # pycolmap.Reconstruction, or known_poses_cv.PointModel
+    point_ids: list[int] = field(default_factory=list)  # the reconstruction's point id of each landmark
     merged_keys: list[list[tuple[str, int]]] = field(default_factory=list)  # all tracks of each landmark
     metric: bool = True  # False after incremental mapping without poses (unknown scale)
     stats: dict = field(default_factory=dict)
@@ -91,19 +114,9 @@ class Landmarks:
 def colmap_camera(camera_id: int, intr: CameraIntrinsics):
     import pycolmap
 
-    d = tuple(intr.distortion) + (0.0,) * (5 - len(intr.distortion))
-    cx, cy = intr.cx + 0.5, intr.cy + 0.5
-    if not any(d):
-        cam = pycolmap.Camera.create_from_model_name(camera_id, "PINHOLE", intr.fx, intr.width, intr.height)
-        cam.params = [intr.fx, intr.fy, cx, cy]
-    elif d[4] == 0.0:
-        cam = pycolmap.Camera.create_from_model_name(camera_id, "OPENCV", intr.fx, intr.width, intr.height)
-        cam.params = [intr.fx, intr.fy, cx, cy, d[0], d[1], d[2], d[3]]
-    else:
-        cam = pycolmap.Camera.create_from_model_name(
-            camera_id, "FULL_OPENCV", intr.fx, intr.width, intr.height
-        )
-        cam.params = [intr.fx, intr.fy, cx, cy, d[0], d[1], d[2], d[3], d[4], 0.0, 0.0, 0.0]
+    model, params = colmap_camera_params(intr)
+    cam = pycolmap.Camera.create_from_model_name(camera_id, model, intr.fx, intr.width, intr.height)
+    cam.params = params
     return cam
 
 
@@ -114,13 +127,141 @@ def rigid3d(m: np.ndarray):
     return pycolmap.Rigid3d(pycolmap.Rotation3d(m[:3, :3]), m[:3, 3].copy())
 
 
-def _tolerance_px_at_1m(rec, cfg: TriangulationConfig) -> dict[int, float]:
+def resolve_backend(name: str) -> str:
+    """ "auto" is pycolmap where it is installed, else OpenCV and scipy."""
+    if name != "auto":
+        return name
+    return "pycolmap" if importlib.util.find_spec("pycolmap") is not None else "opencv"
+
+
+class _ColmapViews:
+    """A pycolmap reconstruction's geometry, as the shared steps ask it (`CvViews` is the other kind)."""
+
+    def __init__(self, rec) -> None:
+        self.rec = rec
+
+    def camera_ids(self) -> list[int]:
+        return sorted(self.rec.cameras)
+
+    def camera_id(self, image_id: int) -> int:
+        return self.rec.image(image_id).camera_id
+
+    def focal(self, camera_id: int) -> tuple[float, float]:
+        k = self.rec.camera(camera_id).calibration_matrix()
+        return float(k[0, 0]), float(k[1, 1])
+
+    def uv(self, image_id: int, idx: int) -> np.ndarray:
+        return self.rec.image(image_id).points2D[idx].xy
+
+    def pose(self, image_id: int) -> np.ndarray:
+        return self.rec.image(image_id).cam_from_world().matrix()
+
+    def centre(self, image_id: int) -> np.ndarray:
+        return self.rec.image(image_id).projection_center()
+
+    def depth(self, image_id: int, xyz: np.ndarray) -> float:
+        return float((self.rec.image(image_id).cam_from_world() * xyz)[2])
+
+    def img_from_cam(self, image_id: int, pc: np.ndarray):
+        return self.rec.camera(self.camera_id(image_id)).img_from_cam(pc)
+
+    def cam_from_img(self, image_id: int, uv: np.ndarray):
+        return self.rec.camera(self.camera_id(image_id)).cam_from_img(uv)
+
+    def project(self, image_id: int, xyz: np.ndarray):
+        return self.rec.image(image_id).project_point(xyz)
+
+
+class _ColmapBackend:
+    """Known poses with pycolmap: its RANSAC multi-view triangulation, its bundle adjustment."""
+
+    def __init__(self, frames: list[FrameObservations], cameras: dict[str, CameraIntrinsics], cfg) -> None:
+        import pycolmap
+
+        self.cfg = cfg
+        self.rec, cam_ids = _new_reconstruction(frames, cameras)
+        for image_id, f in enumerate(frames, start=1):
+            uv = np.asarray(f.uv, np.float64).reshape(-1, 2)
+            self.rec.add_image_with_trivial_frame(
+                pycolmap.Image(f.name, uv, cam_ids[f.camera], image_id), rigid3d(f.cam_from_world)
+            )
+        self.views = _ColmapViews(self.rec)
+        self.opts = pycolmap.EstimateTriangulationOptions()
+        self.opts.ransac.max_error = float(np.radians(cfg.ransac_max_error_deg))
+        self.opts.ransac.random_seed = int(cfg.seed)
+        self.opts.min_tri_angle = float(np.radians(cfg.min_tri_angle_deg))
+
+    def triangulate(self, obs: list[Obs]):
+        """RANSAC triangulation of these observations -> (xyz, inlier observations) or None."""
+        import pycolmap
+
+        rec = self.rec
+        images = [rec.image(i) for i, _ in obs]
+        uv = np.array([images[k].points2D[j].xy for k, (_, j) in enumerate(obs)])
+        res = pycolmap.estimate_triangulation(
+            uv, [im.cam_from_world() for im in images], [rec.camera(im.camera_id) for im in images], self.opts
+        )
+        if res is None:
+            return None
+        inl = np.asarray(res["inliers"], dtype=bool)
+        return np.asarray(res["xyz"], dtype=np.float64), [o for o, ok in zip(obs, inl) if ok]
+
+    def _add(self, xyz: np.ndarray, obs: list[Obs]) -> int:
+        import pycolmap
+
+        track = pycolmap.Track()
+        for image_id, idx in obs:
+            track.add_element(image_id, idx)
+        return self.rec.add_point3D(xyz, track)
+
+    def refine(self, points: list[tuple[np.ndarray, list[Obs]]]) -> list[np.ndarray]:
+        """Bundle adjustment of these points (poses too if `refine_poses`); the points are then taken out
+        again, and the poses stay as adjusted."""
+        pids = [self._add(x, o) for x, o in points]
+        bundle_adjust(self.rec, refine_poses=self.cfg.refine_poses)
+        out = [self.rec.point3D(pid).xyz.copy() for pid in pids]
+        for pid in pids:
+            self.rec.delete_point3D(pid)
+        return out
+
+    def model(self, points: list[tuple[np.ndarray, list[Obs]]], errors: np.ndarray):
+        """The reconstruction with these points (their errors are COLMAP's own), and their ids."""
+        pids = [self._add(x, o) for x, o in points]
+        self.rec.update_point_3d_errors()
+        return self.rec, pids
+
+
+class _CvBackend:
+    """Known poses without pycolmap: OpenCV's camera model, a DLT RANSAC, scipy's least squares."""
+
+    def __init__(self, frames: list[FrameObservations], cameras: dict[str, CameraIntrinsics], cfg) -> None:
+        if cfg.refine_poses:
+            raise ValueError(
+                "triangulation config: refine_poses needs backend 'pycolmap' (opencv holds poses)"
+            )
+        self.views = CvViews(frames, cameras)
+        self.opts = RansacOptions(
+            np.radians(cfg.ransac_max_error_deg), np.radians(cfg.min_tri_angle_deg), int(cfg.seed)
+        )
+
+    def triangulate(self, obs: list[Obs]):
+        return ransac_triangulate(self.views, obs, self.opts)
+
+    def refine(self, points: list[tuple[np.ndarray, list[Obs]]]) -> list[np.ndarray]:
+        return [refine_point(self.views, x, o) for x, o in points]
+
+    def model(self, points: list[tuple[np.ndarray, list[Obs]]], errors: np.ndarray):
+        model = PointModel(self.views)
+        return model, [model.add_point3D(x, o, e) for (x, o), e in zip(points, errors)]
+
+
+def _tolerance_px_at_1m(views, cfg: TriangulationConfig) -> dict[int, float]:
     """Per camera, `merge_radius_share` of the fruit's radius in pixels at 1 m (divide by the depth):
     the centre of a box on any visible part of a fruit lies within its outline, so how far box centres
     may stray from a fruit's projection scales with the whole fruit's size in the image."""
     return {
-        cid: cfg.merge_radius_share * cfg.fruit_radius_m * float(np.sqrt(np.prod(K[[0, 1], [0, 1]])))
-        for cid, K in ((cid, cam.calibration_matrix()) for cid, cam in rec.cameras.items())
+        cid: cfg.merge_radius_share * cfg.fruit_radius_m * float(np.sqrt(np.prod(views.focal(cid))))
+        for cid in views.camera_ids()
     }
 
 
@@ -132,12 +273,12 @@ def _tri_angle_deg(centres: np.ndarray, xyz: np.ndarray) -> float:
     return float(np.degrees(np.arccos(cos.min()))) if len(rays) > 1 else 0.0
 
 
-def _observation_angles(frames: list[FrameObservations], rec) -> tuple[dict, dict]:
+def _observation_angles(frames: list[FrameObservations], views) -> tuple[dict, dict]:
     """Per observation, the box's width and height as angles (rad): width / fx, height / fy; and,
     where the frame counted them, its fruit pixels as a solid angle (sr): pixels / (fx fy)."""
     boxes, fruit = {}, {}
     for image_id, f in enumerate(frames, start=1):
-        fx, fy = rec.camera(rec.image(image_id).camera_id).calibration_matrix()[[0, 1], [0, 1]]
+        fx, fy = views.focal(views.camera_id(image_id))
         wh = (
             np.repeat(np.asarray(f.box_size_px, np.float64)[:, None], 2, axis=1)
             if f.box_wh_px is None
@@ -160,23 +301,23 @@ class _DepthPrior:
     as the prior's sigma on log depth. The truth never enters; only the species' nominal radius does.
     """
 
-    def __init__(self, rec, angular: dict[tuple[int, int], float], cfg: TriangulationConfig) -> None:
-        self.rec, self.angular, self.cfg = rec, angular, cfg
+    def __init__(self, views, angular: dict[tuple[int, int], float], cfg: TriangulationConfig) -> None:
+        self.views, self.angular, self.cfg = views, angular, cfg
         self.scale = 1.0
         self.sigma_log = float(np.hypot(cfg.fruit_radius_cv, 0.2))  # uncalibrated: radius and box spread
         self.calibration_tracks = 0
 
-    def _stat(self, xyz: np.ndarray, obs: list[tuple[int, int]]) -> float | None:
+    def _stat(self, xyz: np.ndarray, obs: list[Obs]) -> float | None:
         vals = []
         for image_id, idx in obs:
-            z = (self.rec.image(image_id).cam_from_world() * xyz)[2]
+            z = self.views.depth(image_id, xyz)
             a = self.angular[(image_id, idx)]
             if z <= 0 or a <= 0:
                 return None
             vals.append(np.log(z * a))
         return float(np.mean(vals))
 
-    def calibrate(self, tracks: list[tuple[np.ndarray, list[tuple[int, int]]]]) -> None:
+    def calibrate(self, tracks: list[tuple[np.ndarray, list[Obs]]]) -> None:
         stats = [v for v in (self._stat(x, o) for x, o in tracks) if v is not None]
         self.calibration_tracks = len(stats)
         if len(stats) < 5:
@@ -186,30 +327,28 @@ class _DepthPrior:
         self.scale = float(np.exp(med))
         self.sigma_log = float(max(1.4826 * np.median(np.abs(logs - med)), self.cfg.fruit_radius_cv))
 
-    def mean_depth(self, xyz: np.ndarray, obs: list[tuple[int, int]]) -> float:
-        return float(np.mean([(self.rec.image(i).cam_from_world() * xyz)[2] for i, _ in obs]))
+    def mean_depth(self, xyz: np.ndarray, obs: list[Obs]) -> float:
+        return float(np.mean([self.views.depth(i, xyz) for i, _ in obs]))
 
     @staticmethod
     def reach(c: dict) -> float:
         return float(c.get("reach", 0.0))
 
-    def solve(self, obs: list[tuple[int, int]], init: np.ndarray | None) -> np.ndarray | None:
+    def solve(self, obs: list[Obs], init: np.ndarray | None) -> np.ndarray | None:
         """Point minimising reprojection error (sigma `reproj_sigma_px`) plus the log-depth prior."""
         from scipy.optimize import least_squares
 
-        rec, cfg = self.rec, self.cfg
-        images = [rec.image(i) for i, _ in obs]
-        cams = [rec.camera(im.camera_id) for im in images]
-        uv = np.array([im.points2D[j].xy for im, (_, j) in zip(images, obs)])
-        poses = [im.cam_from_world().matrix() for im in images]
+        views, cfg = self.views, self.cfg
+        uv = np.array([views.uv(i, j) for i, j in obs])
+        poses = [views.pose(i) for i, _ in obs]
         log_a = np.log([self.angular[o] for o in obs])
         target = np.log(2.0 * cfg.fruit_radius_m * self.scale)
 
         def residuals(x: np.ndarray) -> np.ndarray:
             pc = np.array([p[:, :3] @ x + p[:, 3] for p in poses])
             z = np.maximum(pc[:, 2], 1e-3)
-            pc[:, 2] = z  # pycolmap projects nothing at or behind the camera (None): clamp as above
-            proj = np.array([c.img_from_cam(q) for c, q in zip(cams, pc)]).reshape(-1, 2)
+            pc[:, 2] = z  # nothing projects at or behind the camera: clamp as above
+            proj = np.array([views.img_from_cam(i, q) for (i, _), q in zip(obs, pc)]).reshape(-1, 2)
             r_img = (proj - uv).ravel() / cfg.reproj_sigma_px
             r_depth = (np.mean(np.log(z) + log_a) - target) / self.sigma_log
             return np.append(r_img, r_depth)
@@ -217,13 +356,13 @@ class _DepthPrior:
         if init is None or not np.all(np.isfinite(init)):
             k = len(obs) // 2  # start on the middle ray at the prior's depth
             z0 = 2.0 * cfg.fruit_radius_m * self.scale / self.angular[obs[k]]
-            ray = cams[k].cam_from_img(uv[k])
+            ray = views.cam_from_img(obs[k][0], uv[k])
             ray = np.append(ray[:2], 1.0) if np.size(ray) == 2 else np.asarray(ray, np.float64)
             pc = z0 * ray / ray[2]
             init = poses[k][:, :3].T @ (pc - poses[k][:, 3])
         sol = least_squares(residuals, np.asarray(init, np.float64), x_scale=0.1, method="lm")
         xyz = sol.x
-        depths = [(im.cam_from_world() * xyz)[2] for im in images]
+        depths = [views.depth(i, xyz) for i, _ in obs]
         return xyz if sol.success and min(depths) > 0 else None
 
 
@@ -238,164 +377,164 @@ def _new_reconstruction(frames: list[FrameObservations], cameras: dict[str, Came
     return rec, cam_ids
 
 
+class _KnownPoseSolver:
+    """The steps from tracks to landmark candidates, on either backend's triangulation and geometry."""
+
+    def __init__(self, backend, frames: list[FrameObservations], cfg: TriangulationConfig) -> None:
+        self.backend, self.views, self.cfg = backend, backend.views, cfg
+        self.tol_1m = _tolerance_px_at_1m(self.views, cfg)
+        self.box_angles, self.fruit_sr = _observation_angles(frames, self.views)
+        angular = {o: max(wh) for o, wh in self.box_angles.items()}  # the larger side
+        self.prior = _DepthPrior(self.views, angular, cfg)
+        self.strong_deg = cfg.prior_below_deg if cfg.depth_prior else 0.0
+
+    def fits(self, xyz: np.ndarray, obs: list[Obs], must: frozenset = frozenset()) -> bool:
+        """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
+        within its tolerance: a share of the fruit's radius as it would look at the point's depth (at
+        least `merge_min_px`). The centre of a box on any visible part of a fruit lies within its
+        outline; a partly hidden fruit's box is small and off its centre, so the tolerance scales with
+        the whole fruit, not with the box."""
+        views, cfg = self.views, self.cfg
+        good = []
+        for image_id, idx in obs:
+            uv = views.project(image_id, xyz)
+            if uv is None:
+                return False
+            z = views.depth(image_id, xyz)
+            tol = max(cfg.merge_min_px, self.tol_1m[views.camera_id(image_id)] / max(z, 1e-6))
+            ok = np.linalg.norm(np.asarray(uv) - views.uv(image_id, idx)) <= tol
+            if not ok and image_id in must:
+                return False
+            good.append(ok)
+        return sum(good) >= cfg.merge_fit_share * len(obs)
+
+    def angle(self, xyz: np.ndarray, obs: list[Obs]) -> float:
+        return _tri_angle_deg(np.array([self.views.centre(i) for i, _ in obs]), xyz)
+
+    def solve_strong(self, obs: list[Obs], min_try: int):
+        """RANSAC triangulation (tried on `min_try` or more observations) and whether it stands on its
+        own: enough inliers whose rays meet at a wide enough angle."""
+        got = self.backend.triangulate(obs) if len(obs) >= min_try else None
+        strong = got is not None and len(got[1]) >= self.cfg.min_observations
+        return got, strong and self.angle(*got) >= self.strong_deg
+
+    def solve_any(self, obs: list[Obs]):
+        """(xyz, obs, used the prior): RANSAC triangulation; where the rays meet at a small angle, the
+        prior-weighted solve."""
+        got, strong = self.solve_strong(obs, 2)
+        if strong:
+            return got[0], got[1], False
+        if not self.cfg.depth_prior:
+            return None
+        xyz = self.prior.solve(obs, None if got is None else got[0])
+        return None if xyz is None else (xyz, obs, True)
+
+    def candidates(self, tracks: dict[tuple[str, int], list[Obs]]) -> tuple[list[dict], int]:
+        """One candidate per track that triangulates on its own, or (depth prior) that the prior places
+        where its boxes fit; and the number of tracks tried."""
+        cfg = self.cfg
+        min_obs = (
+            min(cfg.min_observations, cfg.prior_min_observations) if cfg.depth_prior else cfg.min_observations
+        )
+        cands: list[dict] = []
+        weak: list[tuple[tuple[str, int], list[Obs], np.ndarray | None]] = []
+        tried = 0
+        for key in sorted(tracks):
+            obs = tracks[key]
+            if len(obs) < min_obs:
+                continue
+            tried += 1
+            got, strong = self.solve_strong(obs, cfg.min_observations)
+            if strong:
+                cands.append({"keys": [key], "xyz": got[0], "obs": got[1], "prior": False})
+            elif cfg.depth_prior and len(obs) >= cfg.prior_min_observations:
+                weak.append((key, obs, None if got is None else got[0]))
+        if cfg.depth_prior:
+            wide = [
+                (c["xyz"], c["obs"])
+                for c in cands
+                if self.angle(c["xyz"], c["obs"]) >= cfg.calibrate_above_deg
+            ]
+            self.prior.calibrate(wide)
+            for key, obs, init in weak:
+                xyz = self.prior.solve(obs, init)
+                if xyz is not None and self.fits(xyz, obs):
+                    # placed along its rays to within the prior's spread: look that far for its fragments
+                    reach = 3.0 * self.prior.sigma_log * self.prior.mean_depth(xyz, obs)
+                    cands.append({"keys": [key], "xyz": xyz, "obs": obs, "prior": True, "reach": reach})
+        return cands, tried
+
+
 def triangulate_known_poses(
     frames: list[FrameObservations],
     cameras: dict[str, CameraIntrinsics],
     config: TriangulationConfig | None = None,
 ) -> Landmarks:
     """Landmarks from tracks whose frames have poses; poses are held unless `refine_poses`."""
-    import pycolmap
-
     cfg = config or TriangulationConfig()
-    rec, cam_ids = _new_reconstruction(frames, cameras)
-    tracks: dict[tuple[str, int], list[tuple[int, int]]] = {}
-    for image_id, f in enumerate(frames, start=1):
+    for f in frames:
         if f.cam_from_world is None:
             raise ValueError(f"triangulate: frame {f.name} has no pose; use map_without_poses")
-        img = pycolmap.Image(f.name, np.asarray(f.uv, np.float64).reshape(-1, 2), cam_ids[f.camera], image_id)
-        rec.add_image_with_trivial_frame(img, rigid3d(f.cam_from_world))
+    backend_cls = _ColmapBackend if resolve_backend(cfg.backend) == "pycolmap" else _CvBackend
+    solver = _KnownPoseSolver(backend_cls(frames, cameras, cfg), frames, cfg)
+    tracks: dict[tuple[str, int], list[Obs]] = {}
+    for image_id, f in enumerate(frames, start=1):
         for idx, key in enumerate(f.keys):
             tracks.setdefault(key, []).append((image_id, idx))
-
-    opts = pycolmap.EstimateTriangulationOptions()
-    opts.ransac.max_error = float(np.radians(cfg.ransac_max_error_deg))
-    opts.ransac.random_seed = int(cfg.seed)
-    opts.min_tri_angle = float(np.radians(cfg.min_tri_angle_deg))
-
-    def solve(obs: list[tuple[int, int]]):
-        """RANSAC triangulation of these observations -> (xyz, inlier observations) or None."""
-        images = [rec.image(i) for i, _ in obs]
-        uv = np.array([images[k].points2D[j].xy for k, (_, j) in enumerate(obs)])
-        res = pycolmap.estimate_triangulation(
-            uv, [im.cam_from_world() for im in images], [rec.camera(im.camera_id) for im in images], opts
-        )
-        if res is None:
-            return None
-        inl = np.asarray(res["inliers"], dtype=bool)
-        return np.asarray(res["xyz"], dtype=np.float64), [o for o, ok in zip(obs, inl) if ok]
-
-    radius_px_at_1m = _tolerance_px_at_1m(rec, cfg)
-
-    def fits(xyz: np.ndarray, obs: list[tuple[int, int]], must: frozenset = frozenset()) -> bool:
-        """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
-        within its tolerance: a share of the fruit's radius as it would look at the point's depth (at
-        least `merge_min_px`). The centre of a box on any visible part of a fruit lies within its
-        outline; a partly hidden fruit's box is small and off its centre, so the tolerance scales with
-        the whole fruit, not with the box."""
-        good = []
-        for image_id, idx in obs:
-            im = rec.image(image_id)
-            uv = im.project_point(xyz)
-            if uv is None:
-                return False
-            z = (im.cam_from_world() * xyz)[2]
-            tol = max(cfg.merge_min_px, radius_px_at_1m[im.camera_id] / max(z, 1e-6))
-            ok = np.linalg.norm(np.asarray(uv) - im.points2D[idx].xy) <= tol
-            if not ok and image_id in must:
-                return False
-            good.append(ok)
-        return sum(good) >= cfg.merge_fit_share * len(obs)
-
-    box_angles, fruit_sr = _observation_angles(frames, rec)
-    angular = {o: max(wh) for o, wh in box_angles.items()}  # the larger side
-    prior = _DepthPrior(rec, angular, cfg)
-    strong_deg = cfg.prior_below_deg if cfg.depth_prior else 0.0
-    min_obs = cfg.min_observations
-    if cfg.depth_prior:
-        min_obs = min(min_obs, cfg.prior_min_observations)
-
-    def angle(xyz: np.ndarray, obs: list[tuple[int, int]]) -> float:
-        return _tri_angle_deg(np.array([rec.image(i).projection_center() for i, _ in obs]), xyz)
-
-    def solve_strong(obs: list[tuple[int, int]], min_try: int):
-        """RANSAC triangulation (tried on `min_try` or more observations) and whether it stands on its
-        own: enough inliers whose rays meet at a wide enough angle."""
-        got = solve(obs) if len(obs) >= min_try else None
-        return got, got is not None and len(got[1]) >= cfg.min_observations and angle(*got) >= strong_deg
-
-    def solve_any(obs: list[tuple[int, int]]):
-        """(xyz, obs, used the prior): RANSAC triangulation; where the rays meet at a small angle, the
-        prior-weighted solve."""
-        got, strong = solve_strong(obs, 2)
-        if strong:
-            return got[0], got[1], False
-        if not cfg.depth_prior:
-            return None
-        xyz = prior.solve(obs, None if got is None else got[0])
-        return None if xyz is None else (xyz, obs, True)
-
-    cands: list[dict] = []
-    weak: list[tuple[tuple[str, int], list[tuple[int, int]], np.ndarray | None]] = []
-    tried = 0
-    for key in sorted(tracks):
-        obs = tracks[key]
-        if len(obs) < min_obs:
-            continue
-        tried += 1
-        got, strong = solve_strong(obs, cfg.min_observations)
-        if strong:
-            cands.append({"keys": [key], "xyz": got[0], "obs": got[1], "prior": False})
-        elif cfg.depth_prior and len(obs) >= cfg.prior_min_observations:
-            weak.append((key, obs, None if got is None else got[0]))
-    if cfg.depth_prior:
-        wide = [(c["xyz"], c["obs"]) for c in cands if angle(c["xyz"], c["obs"]) >= cfg.calibrate_above_deg]
-        prior.calibrate(wide)
-        for key, obs, init in weak:
-            xyz = prior.solve(obs, init)
-            if xyz is not None and fits(xyz, obs):
-                # placed along its rays to within the prior's spread: look that far for its other fragments
-                reach = 3.0 * prior.sigma_log * prior.mean_depth(xyz, obs)
-                cands.append({"keys": [key], "xyz": xyz, "obs": obs, "prior": True, "reach": reach})
-
+    cands, tried = solver.candidates(tracks)
     merges = (
-        _merge_fragments(cands, solve_any, fits, cfg.merge_search_m, prior.reach)
+        _merge_fragments(cands, solver.solve_any, solver.fits, cfg.merge_search_m, solver.prior.reach)
         if cfg.merge_fragments
         else 0
     )
-
-    point_key: dict[int, tuple[str, int]] = {}
-    point_keys: dict[int, list[tuple[str, int]]] = {}
-    prior_pids: set[int] = set()
-
-    def add(c: dict) -> None:
-        track = pycolmap.Track()
-        for image_id, idx in c["obs"]:
-            track.add_element(image_id, idx)
-        pid = rec.add_point3D(c["xyz"], track)
-        point_key[pid], point_keys[pid] = c["keys"][0], c["keys"]
-        if c["prior"]:
-            prior_pids.add(pid)
-
-    for c in cands:
-        if not c["prior"]:
-            add(c)
     stats = {
         "tracks": len(tracks),
         "tried": tried,
         "triangulated": len(cands) + merges,
         "merged": merges,
         "depth_prior": sum(c["prior"] for c in cands),
-        "depth_prior_scale": round(prior.scale, 4),
-        "depth_prior_sigma_log": round(prior.sigma_log, 4),
+        "depth_prior_scale": round(solver.prior.scale, 4),
+        "depth_prior_sigma_log": round(solver.prior.sigma_log, 4),
+        "backend": resolve_backend(cfg.backend),
     }
+    return _landmarks(solver, cands, stats)
 
-    if cfg.bundle_adjust and rec.num_points3D():
-        bundle_adjust(rec, refine_poses=cfg.refine_poses)
-    for c in cands:  # after bundle adjustment, which knows no depth prior and would undo it
-        if c["prior"]:
-            add(c)
-    lm = _collect(rec, point_key, cfg, stats=stats, prior_pids=prior_pids, tol_1m=radius_px_at_1m)
-    lm.merged_keys = [point_keys.get(pid, [k]) for pid, k in zip(lm.point_ids, lm.keys)]
-    shares = [_seen_shares(rec, pid, box_angles, fruit_sr, cfg.fruit_radius_m) for pid in lm.point_ids]
-    lm.seen_share = [box for box, _ in shares]
-    lm.fruit_share = [fruit for _, fruit in shares]
-    return lm
+
+def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Landmarks:
+    """The candidates refined (bundle adjustment, which knows no depth prior: the prior's points are
+    left out of it, or it would undo them), judged, and put in the backend's reconstruction."""
+    cfg, views = solver.cfg, solver.views
+    strong = [c for c in cands if not c["prior"]]
+    xyz = [c["xyz"] for c in strong]
+    if cfg.bundle_adjust and strong:
+        xyz = solver.backend.refine([(c["xyz"], c["obs"]) for c in strong])
+    points = list(zip(xyz, strong)) + [(c["xyz"], c) for c in cands if c["prior"]]
+    keep, err, ang = _judge(views, [(x, c["obs"]) for x, c in points], cfg, solver.tol_1m,
+                            [c["prior"] for _, c in points])  # fmt: skip
+    kept = [p for p, k in zip(points, keep) if k]
+    rec, pids = solver.backend.model([(x, c["obs"]) for x, c in kept], err[keep])
+    shares = [_seen_shares(views, x, c["obs"], solver.box_angles, solver.fruit_sr, cfg.fruit_radius_m)
+              for x, c in kept]  # fmt: skip
+    return Landmarks(
+        np.array([x for x, _ in kept], dtype=np.float64).reshape(-1, 3),
+        [c["keys"][0] for _, c in kept],
+        np.array([len(c["obs"]) for _, c in kept], dtype=np.int64),
+        err[keep],
+        ang[keep],
+        rec,
+        pids,
+        [c["keys"] for _, c in kept],
+        True,
+        dict(stats, landmarks=len(kept)),
+        [box for box, _ in shares],
+        [fruit for _, fruit in shares],
+    )
 
 
 def _seen_shares(
-    rec, pid: int, box_angles: dict, fruit_sr: dict, radius_m: float
+    views, xyz: np.ndarray, obs: list[Obs], box_angles: dict, fruit_sr: dict, radius_m: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """How much of the fruit each observation of point `pid` showed: its box area over the box of a
+    """How much of the fruit each observation of the point showed: its box area over the box of a
     whole fruit of `radius_m` at the point, and its fruit area over the whole fruit's image (NaN where
     not measured). A box tells the extent of what showed, the fruit pixels how much of it is fruit: a
     box on sunlit soil, or on a fruit behind a lattice of leaves, has little.
@@ -403,13 +542,12 @@ def _seen_shares(
     A fruit off the optical axis images larger than pi (f r / z)^2: by 1 / cos(theta), its solid angle
     pi r^2 / d^2 spread over 1 / cos^3(theta) of image plane per steradian, with d = z / cos(theta).
     """
-    p = rec.point3D(pid)
     box, fruit = [], []
-    for el in p.track.elements:
-        pc = rec.image(el.image_id).cam_from_world() * p.xyz
+    for key in obs:
+        p = views.pose(key[0])
+        pc = p[:, :3] @ xyz + p[:, 3]
         z = pc[2]
         whole = (radius_m / z) ** 2 * np.linalg.norm(pc) / z  # (r / z)^2 / cos(theta), in rad^2
-        key = (el.image_id, el.point2D_idx)
         w, h = box_angles[key]
         box.append(w * h / (4.0 * whole))
         fruit.append(fruit_sr[key] / (np.pi * whole) if key in fruit_sr else np.nan)
@@ -483,54 +621,47 @@ def bundle_adjust(rec, refine_poses: bool = False) -> None:
     adjuster.solve()
 
 
-def _collect(
-    rec,
-    point_key: dict[int, tuple[str, int]],
+def _reproj_error_px(views, xyz: np.ndarray, obs: list[Obs]) -> float:
+    """Mean distance between the point's projections and its keypoints (COLMAP's point error)."""
+    errs = []
+    for image_id, idx in obs:
+        uv = views.project(image_id, xyz)
+        if uv is None:
+            return float("inf")
+        errs.append(np.linalg.norm(np.asarray(uv) - views.uv(image_id, idx)))
+    return float(np.mean(errs))
+
+
+def _judge(
+    views,
+    points: list[tuple[np.ndarray, list[Obs]]],
     cfg: TriangulationConfig,
-    stats: dict,
-    prior_pids: set[int] = frozenset(),
     tol_1m: dict[int, float] | None = None,
-):
-    """Landmarks from the reconstruction's points, dropping the doubtful ones. `tol_1m` (per camera,
-    from `_tolerance_px_at_1m`) is given when the scale is metric: then landmarks beyond `max_range_m`
-    go, and the reprojection limit grows to the fit tolerance at the point's depth."""
+    from_prior: list[bool] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which points stay (mask), their reprojection errors and triangulation angles. A point goes when
+    it is behind a camera that saw it, its error is too large, or (unless the depth prior placed it) its
+    rays meet too narrowly. `tol_1m` (per camera, from `_tolerance_px_at_1m`) is given when the scale is
+    metric: then points beyond `max_range_m` go, and the error limit grows to the fit tolerance at the
+    point's depth."""
     metric = tol_1m is not None
-    rec.update_point_3d_errors()
-    xyz, keys, n_obs, err, ang, pids = [], [], [], [], [], []
-    for pid in sorted(rec.point3D_ids()):
-        p = rec.point3D(pid)
-        images = [rec.image(el.image_id) for el in p.track.elements]
-        centres = np.array([im.projection_center() for im in images])
-        depths = np.array([(im.cam_from_world() * p.xyz)[2] for im in images])
+    keep, err, ang = [], [], []
+    for k, (xyz, obs) in enumerate(points):
+        ids = [i for i, _ in obs]
+        centres = np.array([views.centre(i) for i in ids]).reshape(-1, 3)
+        depths = np.array([views.depth(i, xyz) for i in ids])
         depth_ok = bool(np.all(depths > 0))  # in front of every camera that saw it
-        angle = _tri_angle_deg(centres, p.xyz)
-        near = np.min(np.linalg.norm(centres - p.xyz, axis=1)) <= cfg.max_range_m if metric else True
-        narrow = angle < cfg.min_tri_angle_deg and pid not in prior_pids  # the prior placed it, not parallax
+        angle = _tri_angle_deg(centres, xyz)
+        near = np.min(np.linalg.norm(centres - xyz, axis=1)) <= cfg.max_range_m if metric else True
+        narrow = angle < cfg.min_tri_angle_deg and not (from_prior and from_prior[k])  # prior, not parallax
         max_error = cfg.max_reproj_error_px
         if metric and depth_ok:  # a near fruit's boxes stray further from its centre (partly hidden)
-            max_error = max(max_error, np.mean([tol_1m[im.camera_id] for im in images]) / depths.mean())
-        if not depth_ok or not near or p.error > max_error or narrow:
-            rec.delete_point3D(pid)
-            continue
-        xyz.append(p.xyz.copy())
-        pids.append(pid)
-        keys.append(point_key.get(pid, ("", -1)))
-        n_obs.append(p.track.length())
-        err.append(p.error)
+            max_error = max(max_error, np.mean([tol_1m[views.camera_id(i)] for i in ids]) / depths.mean())
+        e = _reproj_error_px(views, xyz, obs)
+        keep.append(depth_ok and near and e <= max_error and not narrow)
+        err.append(e)
         ang.append(angle)
-    stats = dict(stats, landmarks=len(xyz))
-    return Landmarks(
-        np.array(xyz, dtype=np.float64).reshape(-1, 3),
-        keys,
-        np.array(n_obs, dtype=np.int64),
-        np.array(err, dtype=np.float64),
-        np.array(ang, dtype=np.float64),
-        rec,
-        pids,
-        [[k] for k in keys],
-        metric,
-        stats,
-    )
+    return np.array(keep, dtype=bool), np.array(err, dtype=np.float64), np.array(ang, dtype=np.float64)
 
 
 def map_without_poses(
@@ -593,10 +724,30 @@ def map_without_poses(
             np.zeros((0, 3)), [], np.zeros(0, np.int64), np.zeros(0), np.zeros(0), empty, metric=False
         )
     rec = max(models.values(), key=lambda r: r.num_points3D())
-    point_key = {}
-    for pid in rec.point3D_ids():
-        el = rec.point3D(pid).track.elements[0]
-        point_key[pid] = frames[el.image_id - 1].keys[el.point2D_idx]
-    cfg_loose = TriangulationConfig(**{**cfg.__dict__, "min_tri_angle_deg": 0.0})
-    lm = _collect(rec, point_key, cfg_loose, stats={"models": len(models)})
-    return lm
+    views = _ColmapViews(rec)
+    pids = sorted(rec.point3D_ids())
+    points = [
+        (
+            rec.point3D(pid).xyz.copy(),
+            [(el.image_id, el.point2D_idx) for el in rec.point3D(pid).track.elements],
+        )
+        for pid in pids
+    ]
+    keep, err, ang = _judge(views, points, replace(cfg, min_tri_angle_deg=0.0))
+    for pid, ok in zip(pids, keep):
+        if not ok:
+            rec.delete_point3D(pid)
+    kept = [p for p, ok in zip(points, keep) if ok]
+    keys = [frames[obs[0][0] - 1].keys[obs[0][1]] for _, obs in kept]
+    return Landmarks(
+        np.array([x for x, _ in kept], dtype=np.float64).reshape(-1, 3),
+        keys,
+        np.array([len(obs) for _, obs in kept], dtype=np.int64),
+        err[keep],
+        ang[keep],
+        rec,
+        [pid for pid, ok in zip(pids, keep) if ok],
+        [[k] for k in keys],
+        False,
+        {"models": len(models), "landmarks": len(kept)},
+    )
