@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # CI, onboard path: a venv with ONLY the core dependencies (what the RB5 gets: `pip install -e .`, no
-# extras), then `canopy daemon --config configs/rb5.toml --dry-run`. Fails if the onboard path imports
-# anything from the sim / recon / train extras (trimesh, embreex, pycolmap, torch, ...).
+# extras), then `canopy daemon --config configs/rb5.toml --dry-run`, and a small known-pose
+# triangulation on the OpenCV backend. Fails if the onboard path imports anything from the sim / recon /
+# train extras (trimesh, embreex, pycolmap, torch, ...).
 #
 #   .ci/onboard_check.sh              # venv in a fresh temporary directory, removed afterwards
 #   ONBOARD_VENV=/tmp/v .ci/onboard_check.sh   # reuse (or create) this venv
@@ -24,6 +25,10 @@ present = [m for m in ("trimesh", "embreex", "pycolmap", "torch", "pyrealsense2"
            if importlib.util.find_spec(m) is not None]
 if present:
     sys.exit(f"onboard check: the core venv has extras installed: {present}")
+from actors.reconstruction.triangulate import resolve_backend
+
+if resolve_backend("auto") != "opencv":
+    sys.exit("onboard check: without pycolmap the triangulation backend 'auto' must be opencv")
 PY
 # Run the dry run with a guard that fails on the first import of an extra, naming who imported it.
 "$venv/bin/python" - <<'PY'
@@ -62,5 +67,30 @@ text = pathlib.Path("configs/rb5.toml").read_text().replace("[mission]\n", f'[mi
 code = main(["daemon", "--config", str(tmp / "vehicle.toml"), "--dry-run"])
 if code != 0:
     sys.exit(f"onboard check: canopy daemon --dry-run with a mission exited {code}")
+
+# Fruit tracks to landmarks with known poses, as counting on the vehicle would: five points seen from a
+# 1.5 m pass, 0.3 px noise, recovered within 2 cm.
+import numpy as np
+
+from actors.messages import CameraIntrinsics
+from actors.reconstruction.triangulate import FrameObservations, TriangulationConfig, triangulate_known_poses
+
+intr = CameraIntrinsics(640, 480, 400.0, 400.0, 319.5, 239.5)
+rng = np.random.default_rng(0)
+pts = np.array([[-0.4, 3.0, 1.0], [0.0, 3.4, 1.4], [0.3, 2.8, 0.8], [0.5, 3.6, 1.2], [-0.2, 3.2, 1.6]])
+cam_from_world_rot = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # looking along +y, z up
+frames = []
+for k in range(12):
+    m = np.eye(4)
+    m[:3, :3] = cam_from_world_rot
+    m[:3, 3] = -cam_from_world_rot @ np.array([-0.75 + 0.135 * k, 0.0, 1.2])
+    pc = pts @ m[:3, :3].T + m[:3, 3]
+    uv = pc[:, :2] / pc[:, 2:] * 400.0 + [320.0, 240.0] + rng.normal(0, 0.3, (len(pts), 2))
+    frames.append(FrameObservations(f"f{k}", "cam", m, tuple(("cam", i) for i in range(len(pts))), uv,
+                                    np.full(len(pts), 20.0)))
+lm = triangulate_known_poses(frames, {"cam": intr}, TriangulationConfig(backend="opencv"))
+err = [float(np.linalg.norm(x - pts[key[1]])) for x, key in zip(lm.xyz, lm.keys)]
+if len(lm) != len(pts) or max(err) > 0.02:
+    sys.exit(f"onboard check: opencv triangulation gave {len(lm)} of {len(pts)} points, errors {err}")
 print("onboard check: ok (core dependencies only)")
 PY

@@ -724,6 +724,14 @@ def map_without_poses(
             np.zeros((0, 3)), [], np.zeros(0, np.int64), np.zeros(0), np.zeros(0), empty, metric=False
         )
     rec = max(models.values(), key=lambda r: r.num_points3D())
+    return _unposed_landmarks(rec, frames, cfg, {"models": len(models)})
+
+
+def _unposed_landmarks(
+    rec, frames: list[FrameObservations], cfg: TriangulationConfig, stats: dict
+) -> Landmarks:
+    """The mapped points judged (with no metric scale: no range or fit tolerance, no angle limit), the
+    rejected ones taken out of `rec`."""
     views = _ColmapViews(rec)
     pids = sorted(rec.point3D_ids())
     points = [
@@ -749,5 +757,5 @@ def map_without_poses(
         [pid for pid, ok in zip(pids, keep) if ok],
         [[k] for k in keys],
         False,
-        {"models": len(models), "landmarks": len(kept)},
+        dict(stats, landmarks=len(kept)),
     )
