@@ -66,7 +66,8 @@ def test_known_answer_points_are_recovered_through_distortion():
     for k in range(15):
         cw = look_at(np.array([-1.0 + 0.14 * k, 0.0, 1.2]), np.array([-1.0 + 0.14 * k, 3.0, 1.2]))
         pc = pts @ cw[:3, :3].T + cw[:3, 3]
-        uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), INTR_K(intr), np.array(intr.distortion))
+        k_mat, dist = intrinsic_matrix(intr), np.array(intr.distortion)
+        uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), k_mat, dist)
         uv = uv.reshape(-1, 2) + rng.normal(0, 0.3, (len(pts), 2))
         frames.append(FrameObservations(f"f{k}", "cam", cw, tuple(("cam", i) for i in range(len(pts))), uv,
                                         np.full(len(pts), 20.0)))  # fmt: skip
@@ -78,7 +79,7 @@ def test_known_answer_points_are_recovered_through_distortion():
     assert lm.reproj_error_px.max() < 1.0 and (lm.n_obs == 15).all()
 
 
-def INTR_K(intr: CameraIntrinsics) -> np.ndarray:  # noqa: N802
+def intrinsic_matrix(intr: CameraIntrinsics) -> np.ndarray:
     return np.array([[intr.fx, 0, intr.cx + 0.5], [0, intr.fy, intr.cy + 0.5], [0, 0, 1.0]])
 
 

@@ -241,7 +241,8 @@ class ModelPoint:
 
 
 class PointModel:
-    """Cameras, posed images and points: what the count reads of a reconstruction, and writes."""
+    """Cameras, posed images and points: what the count reads of a reconstruction, and writes. The
+    method names are pycolmap.Reconstruction's, as the count takes either."""
 
     def __init__(self, views: CvViews) -> None:
         self.cameras = dict(views.intrinsics)
@@ -251,18 +252,18 @@ class PointModel:
         }
         self.points: dict[int, ModelPoint] = {}
 
-    def add_point3D(self, xyz: np.ndarray, track: list[Obs], error: float) -> int:  # noqa: N802
+    def add_point3D(self, xyz: np.ndarray, track: list[Obs], error: float) -> int:
         pid = max(self.points, default=0) + 1
         self.points[pid] = ModelPoint(np.asarray(xyz, np.float64), list(track), float(error))
         return pid
 
-    def point3D_ids(self) -> list[int]:  # noqa: N802
+    def point3D_ids(self) -> list[int]:
         return sorted(self.points)
 
-    def point3D(self, pid: int) -> ModelPoint:  # noqa: N802
+    def point3D(self, pid: int) -> ModelPoint:
         return self.points[pid]
 
-    def num_points3D(self) -> int:  # noqa: N802
+    def num_points3D(self) -> int:
         return len(self.points)
 
     def num_reg_images(self) -> int:
@@ -296,7 +297,7 @@ class PointModel:
             )
         (folder / "points3D.txt").write_text("\n".join(lines) + "\n")
 
-    def export_PLY(self, path: str | Path) -> None:  # noqa: N802
+    def export_PLY(self, path: str | Path) -> None:
         """Points with their colours, as an ASCII PLY."""
         head = ["ply", "format ascii 1.0", f"element vertex {len(self.points)}"]
         head += [f"property float {a}" for a in "xyz"] + [
