@@ -1,4 +1,5 @@
-"""ENU/FLU <-> NED/FRD: the one place where our frames meet MAVLink's.
+"""Our frames and the conversions between them: ENU/FLU <-> NED/FRD (the one place where our frames meet
+MAVLink's), quaternions and rotation matrices, and where a camera's axes sit in the body.
 
 Ours: world x along the rows, y across, z up (treated as East, North, Up for MAVLink); body FLU.
 MAVLink/PX4: local NED (x North, y East, z Down); body FRD. Both the simulated flight controller and
@@ -9,6 +10,7 @@ Positions and velocities: (x, y, z)_ENU -> (y, x, -z)_NED. Body vectors (rates, 
 world_from_body; q_ned_frd = q_ned_enu * q_enu_flu * q_flu_frd. Euler angles are the aerospace
 Z-Y-X sequence (yaw, then pitch, then roll); ATTITUDE carries them for NED/FRD, where roll right
 and nose up are positive and yaw is clockwise from North.
+Camera axes are OpenCV's (x right, y down, z forward).
 Every function takes arrays of shape (..., 3) or (..., 4) and returns new float arrays.
 """
 
@@ -96,6 +98,12 @@ def quat_from_matrix(r) -> np.ndarray:
 
 def quat_to_matrix(q) -> np.ndarray:
     """Rotation matrix (..., 3, 3) of a unit (w, x, y, z) quaternion."""
+    q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        w, x, y, z = q.tolist()
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if n > 0:  # else (zero or NaN) the batch code below gives NaN, as numpy does
+            return _quat_to_matrix_one(w / n, x / n, y / n, z / n)
     q = quat_normalize(q)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(
@@ -108,6 +116,18 @@ def quat_to_matrix(q) -> np.ndarray:
     )
 
 
+def _quat_to_matrix_one(w: float, x: float, y: float, z: float) -> np.ndarray:
+    """`quat_to_matrix` of one unit quaternion in plain floats, to the last bit the same as the batch: the
+    controller, the IMU and the flight controller each convert one attitude hundreds of times a second."""
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 def quat_enu_flu_to_ned_frd(q) -> np.ndarray:
     """world_from_body attitude from ours (ENU world, FLU body) to MAVLink's (NED world, FRD body)."""
     return quat_canonical(quat_multiply(quat_multiply(Q_NED_ENU, q), Q_FLU_FRD))
@@ -116,6 +136,22 @@ def quat_enu_flu_to_ned_frd(q) -> np.ndarray:
 def quat_ned_frd_to_enu_flu(q) -> np.ndarray:
     """The inverse of `quat_enu_flu_to_ned_frd` (both fixed rotations are half turns, self-inverse)."""
     return quat_canonical(quat_multiply(quat_multiply(Q_NED_ENU, q), Q_FLU_FRD))
+
+
+# --------------------------------------------------------------------------- cameras on the body
+
+# Columns are the OpenCV camera axes in the body frame (FLU) of a camera looking straight ahead:
+# x right = -left, y down = -up, z forward = forward.
+BODY_FROM_OPENCV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+BODY_FROM_OPENCV.setflags(write=False)
+
+
+def body_from_camera(offset_m=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """body_from_camera (4, 4) of a camera looking straight ahead, its centre at `offset_m` in the body."""
+    t = np.eye(4)
+    t[:3, :3] = BODY_FROM_OPENCV
+    t[:3, 3] = offset_m
+    return t
 
 
 # --------------------------------------------------------------------------- Euler angles

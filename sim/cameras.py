@@ -11,12 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from actors.frames import BODY_FROM_OPENCV
 from actors.messages import CameraIntrinsics
 from actors.mission import CameraSettings
-
-# Columns are the OpenCV camera axes (x right, y down, z forward) in the body frame (FLU) of a camera
-# looking straight ahead: right = -left, down = -up, forward = forward.
-_FRONT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def mount(yaw_deg: float = 0.0, pitch_deg: float = 0.0, position_m=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -26,7 +23,7 @@ def mount(yaw_deg: float = 0.0, pitch_deg: float = 0.0, position_m=(0.0, 0.0, 0.
     # about body +y (left), a positive angle turns the nose down, so pitch up is -p
     ry = np.array([[np.cos(-p), 0.0, np.sin(-p)], [0.0, 1.0, 0.0], [-np.sin(-p), 0.0, np.cos(-p)]])
     t = np.eye(4)
-    t[:3, :3] = rz @ ry @ _FRONT
+    t[:3, :3] = rz @ ry @ BODY_FROM_OPENCV
     t[:3, 3] = position_m
     return t
 

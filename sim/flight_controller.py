@@ -27,7 +27,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from actors import frames
-from sim import px4_modes
+from actors.autopilot import px4
 from sim.battery import Battery, BatteryParams
 from sim.quadrotor import Quadrotor, QuadrotorParams
 
@@ -51,6 +51,17 @@ _SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
 )
 _MAG_ENU_GAUSS = frames.ned_to_enu_xyz(0.21, 0.01, 0.43)  # a mid-latitude field (NED 0.21, 0.01, 0.43)
+
+# The mode flown for a requested PX4 mode (by its name in `px4.MODES`). Position and altitude control
+# hold: there is no pilot's stick here to move the vehicle. A mode not listed is refused.
+_FLOWN_MODES = {"offboard": "offboard", "hold": "hold", "land": "land", "posctl": "hold", "altctl": "hold"}
+
+
+def flown_mode(main: int, sub: int = 0) -> str | None:
+    """The mode the simulated controller flies when MAV_CMD_DO_SET_MODE asks for (main, sub), or None."""
+    if main == px4.MAIN_AUTO and sub == 0:  # AUTO with no sub mode: hold, as PX4 does
+        return "hold"
+    return _FLOWN_MODES.get(px4.mode_name_of(main, sub))
 
 
 @dataclass(frozen=True)
@@ -236,7 +247,7 @@ class SimFlightController:
             if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 result = UNSUPPORTED
             else:
-                name = px4_modes.mode_name(int(p[1]), int(p[2]))
+                name = flown_mode(int(p[1]), int(p[2]))
                 result = DENIED if name is None else self._set_mode(name, now_ns)
         elif cmd == mavlink.MAV_CMD_NAV_LAND:
             result = self._set_mode("land", now_ns)
@@ -439,7 +450,7 @@ class SimFlightController:
 
     @property
     def custom_mode(self) -> int:
-        return px4_modes.custom_mode_of(self.mode)
+        return px4.custom_mode(self.mode)
 
     @property
     def system_status(self) -> int:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from actors.frames import quat_to_matrix
 from actors.messages import ImuSample
 from sim.truth import TrueState
 
@@ -40,18 +41,6 @@ class ImuConfig:
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # IMU position in the body frame (FLU)
     accel_range_mps2: float = 16 * GRAVITY_MPS2  # saturation
     gyro_range_rps: float = float(np.radians(2000.0))
-
-
-def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64) / np.linalg.norm(q_wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def ideal_reading(state: TrueState, lever_arm_m=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:

@@ -13,9 +13,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from actors.messages import CameraIntrinsics, DepthFrame, FruitTruth, ImuSample, RgbFrame, StereoFrame
+from actors.poses import pose_matrix
 from runtime import Actor, Output
 from sim.cameras import mount
-from sim.imu import ImuConfig, ImuModel, quat_to_matrix
+from sim.imu import ImuConfig, ImuModel
 from sim.render import D455_BASELINE_M, DepthModel, Lighting, Renderer
 from sim.truth import TrueState
 
@@ -23,10 +24,7 @@ Truth = Callable[[int], TrueState]
 
 
 def world_from_body(state: TrueState) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3] = quat_to_matrix(state.orientation_wxyz)
-    m[:3, 3] = state.position_m
-    return m
+    return pose_matrix(state.position_m, state.orientation_wxyz)
 
 
 @dataclass(frozen=True, eq=False)

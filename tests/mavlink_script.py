@@ -15,10 +15,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from actors import frames
+from actors.autopilot import px4
 from actors.messages import FlightControllerState, ImuSample, RateThrustSetpoint
 from runtime import Actor, Output
 from runtime.bytelink import ByteLink
-from sim import px4_modes
 
 
 @dataclass
@@ -99,8 +99,7 @@ class ScriptedCompanion(Actor):
                 await self.imu.send(ImuSample(now, acc, gyro))
             elif kind == "SYS_STATUS":
                 self.log.sys_status.append((now, msg.voltage_battery / 1000, msg.battery_remaining))
-                main, sub = px4_modes.decode_custom_mode(self.custom_mode)
-                mode = px4_modes.mode_name(main, sub) or "other"
+                mode = px4.mode_name(self.custom_mode)
                 state = FlightControllerState(
                     now, self.armed, mode, msg.voltage_battery / 1000, msg.battery_remaining / 100
                 )
@@ -156,7 +155,7 @@ class ScriptedCompanion(Actor):
                 if since >= (p.prestream_s if not self.log.refused else max(1.0, p.prestream_s)):
                     new = "ask_offboard"
             elif state == "ask_offboard":
-                self.command(mavlink.MAV_CMD_DO_SET_MODE, 1, px4_modes.MAIN_OFFBOARD)
+                self.command(mavlink.MAV_CMD_DO_SET_MODE, 1, px4.MAIN_OFFBOARD)
                 new = "wait_offboard"
             elif state == "wait_offboard":
                 r = self.last_ack(mavlink.MAV_CMD_DO_SET_MODE)

@@ -11,12 +11,11 @@ from actors.controller.geometric import (
     GeometricController,
     Reference,
     hover_reference,
-    quat_to_matrix,
     reference_from_trajectory,
 )
-from actors.frames import quat_from_matrix
+from actors.frames import quat_from_matrix, quat_to_matrix
 from actors.messages import Trajectory
-from actors.planner.primitives import min_jerk
+from actors.trajectory import min_jerk
 
 G = 9.81
 

@@ -14,10 +14,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from actors import frames
+from actors.autopilot import px4
 from actors.messages import FlightControllerState, ImuSample, Odometry, RateThrustSetpoint
 from runtime import Actor, Graph, Input, SimClock
 from runtime.bytelink import MemoryLink
-from sim import px4_modes
 from sim.flight_controller import FcConfig, SimFlightController
 from sim.quadrotor import Quadrotor, QuadrotorParams
 from sim.world import World
@@ -27,7 +27,7 @@ from mavlink_script import Plan, ScriptedCompanion, window  # noqa: E402
 
 S = 1_000_000_000
 D5 = np.radians(5.0)  # half of a 10 degree roll
-OFFBOARD = px4_modes.encode_custom_mode(px4_modes.MAIN_OFFBOARD)
+OFFBOARD = px4.encode_custom_mode(px4.MAIN_OFFBOARD)
 
 
 class Sink(Actor):
@@ -144,7 +144,7 @@ def test_offboard_refused_without_setpoints_then_failsafe_lands():
     assert np.all(np.abs(z_hold - 2.0) < 0.3)
     assert t_disarm > t_land and window(world.track, t_disarm, t_disarm + S, col=3).max() == 0.0
     hb_modes = {c for t, _, c in comp.log.heartbeats if t_fs < t < t_land}
-    assert hb_modes == {px4_modes.custom_mode_of("hold")}
+    assert hb_modes == {px4.custom_mode("hold")}
     assert not world.collided
 
 
@@ -218,7 +218,7 @@ def test_telemetry_by_hand():
         [imu.xacc, imu.yacc, imu.zacc], [0, -9.81 * np.sin(2 * D5), -9.81 * np.cos(2 * D5)], atol=1e-5
     )
     hb = got["HEARTBEAT"]
-    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.custom_mode == px4_modes.custom_mode_of("hold")
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.custom_mode == px4.custom_mode("hold")
     assert (
         not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         and hb.system_status == mavlink.MAV_STATE_STANDBY

@@ -146,3 +146,34 @@ def test_quat_from_matrix_half_turns():
     for axis in np.eye(3):
         r = 2.0 * np.outer(axis, axis) - np.eye(3)  # a half turn about the axis: trace -1
         np.testing.assert_allclose(frames.quat_from_matrix(r), np.concatenate([[0.0], axis]), atol=1e-12)
+
+
+@given(
+    st.lists(st.floats(-2.0, 2.0, allow_nan=False), min_size=4, max_size=4).filter(
+        lambda q: np.linalg.norm(q) > 1e-3
+    )
+)
+def test_quat_to_matrix_of_one_is_the_batch_to_the_last_bit(q):
+    """One quaternion takes a plain-float path; it must agree bit for bit with the batch (numpy) path
+    and with normalising by the vector norm first, as a simulated flight's digest depends on it."""
+    one = frames.quat_to_matrix(q)
+    batch = frames.quat_to_matrix(np.array([q, q]))[1]
+    w, x, y, z = np.asarray(q) / np.linalg.norm(q)
+    by_norm = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    assert one.tobytes() == batch.tobytes() == by_norm.tobytes()
+
+
+def test_camera_axes_in_the_body():
+    """A camera looking ahead sees the body's forward along its z, its left along -x, its up along -y."""
+    t = frames.body_from_camera((0.1, 0.0, 0.02))
+    np.testing.assert_array_equal(t[:3, :3] @ [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(t[:3, :3] @ [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(t[:3, :3] @ [0.0, -1.0, 0.0], [0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(t[:3, 3], [0.1, 0.0, 0.02])
+    assert np.linalg.det(t[:3, :3]) == 1.0

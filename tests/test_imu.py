@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from actors.frames import quat_to_matrix
 from runtime import derive_rng
-from sim.imu import GRAVITY_MPS2, ImuConfig, ImuModel, ImuNoise, ideal_reading, quat_to_matrix
+from sim.imu import GRAVITY_MPS2, ImuConfig, ImuModel, ImuNoise, ideal_reading
 from sim.truth import TrueState
 
 RATE = 400.0

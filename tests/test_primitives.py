@@ -5,17 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from actors.planner.feasibility import InputLimits, input_feasible, max_speed
 from actors.planner.polyroots import interval_min, interval_roots
-from actors.planner.primitives import (
-    END_BRAKE,
-    END_FREE,
-    END_FREE_VELOCITY,
-    END_REST,
-    InputLimits,
-    input_feasible,
-    max_speed,
-    min_jerk,
-)
+from actors.trajectory import END_BRAKE, END_FREE, END_FREE_VELOCITY, END_REST, min_jerk
 
 
 def _random_batch(rng, m=64):

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from actors.planner.primitives import min_jerk
+from actors.frames import body_from_camera
 from actors.planner.pyramids import PyramidSet, start_exit_time, world_to_camera
-from canopy.bench.planner import Scene, body_from_camera, default_intrinsics, orchard_scene
+from actors.trajectory import min_jerk
+from sim.depth_scenes import Scene, default_intrinsics, orchard_scene
 
 R = 0.25
 START_FREE = 0.3

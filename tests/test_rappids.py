@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from actors.planner.primitives import min_jerk
+from actors.frames import body_from_camera
+from actors.planner.naive import select_naive
 from actors.planner.pyramids import PyramidSet
 from actors.planner.rappids import (
     GlobalPath,
@@ -20,9 +21,9 @@ from actors.planner.rappids import (
     open_beyond,
     sample_goals,
     select,
-    select_naive,
 )
-from canopy.bench.planner import Scene, body_from_camera, default_intrinsics, orchard_scene
+from actors.trajectory import min_jerk
+from sim.depth_scenes import Scene, default_intrinsics, orchard_scene
 
 K = default_intrinsics()
 R = 0.25

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 from actors.controller.actor import ControllerActor
-from actors.controller.geometric import ControllerConfig, quat_to_matrix
-from actors.frames import quat_from_matrix
+from actors.controller.geometric import ControllerConfig
+from actors.frames import body_from_camera, quat_from_matrix, quat_to_matrix
 from actors.messages import DepthFrame, Odometry, RateThrustSetpoint
 from actors.planner.actor import PlannerActor
-from canopy.bench.planner import body_from_camera, default_intrinsics, orchard_scene
 from runtime import Actor, Graph, Input, Output, Policy, SimClock
+from sim.depth_scenes import default_intrinsics, orchard_scene
 
 G = 9.81
 

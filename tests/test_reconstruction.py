@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from actors.messages import CameraIntrinsics, Odometry
+from actors.poses import PoseTrack
 from actors.reconstruction.assign import assign_trees
 from actors.reconstruction.cluster import cluster_landmarks, seen_views
-from actors.reconstruction.flight import PoseTrack
 from actors.reconstruction.score import FruitTable, score, visible_truth
 from actors.reconstruction.triangulate import (
     FrameObservations,

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from actors.frames import quat_from_matrix
+from actors.frames import body_from_camera, quat_from_matrix
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
 from sim.imu import ImuConfig, ImuModel, ImuNoise
@@ -14,10 +14,7 @@ from sim.orchard_gen import build_orchard
 from sim.render import Renderer
 from sim.truth import TrueState
 
-# Camera axes in the body (FLU): x right = -y_b, y down = -z_b, z forward = x_b.
-BODY_FROM_CAMERA = np.eye(4)
-BODY_FROM_CAMERA[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-BODY_FROM_CAMERA[:3, 3] = [0.08, 0.0, 0.02]
+BODY_FROM_CAMERA = body_from_camera((0.08, 0.0, 0.02))
 
 
 def euler_matrix(roll, pitch, yaw):

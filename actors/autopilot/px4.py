@@ -63,7 +63,13 @@ def custom_mode(name: str) -> int:
 
 
 def mode_name(custom: int) -> str:
-    main, sub = decode_custom_mode(custom)
+    """The name in MODES of a HEARTBEAT custom_mode, or "px4:main.sub" for a mode not named there."""
+    return mode_name_of(*decode_custom_mode(custom))
+
+
+def mode_name_of(main: int, sub: int = 0) -> str:
+    """The name in MODES of a main and sub mode (as MAV_CMD_DO_SET_MODE carries them), or "px4:main.sub".
+    Only AUTO's sub modes are modes of their own; other main modes ignore the sub mode."""
     for name, (m, s) in MODES.items():
         if m == main and (s == sub or (m != MAIN_AUTO and s == 0)):
             return name

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from actors.frames import quat_to_matrix
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -50,18 +52,6 @@ class Reference:
     jerk_mps3: np.ndarray
     yaw_rad: float
     yaw_rate_rps: float = 0.0
-
-
-def quat_to_matrix(q_wxyz) -> np.ndarray:
-    """world_from_body rotation of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = np.asarray(q_wxyz, float) / np.linalg.norm(q_wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _vee(m: np.ndarray) -> np.ndarray:

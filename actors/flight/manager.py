@@ -13,8 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from actors.messages import FlightControllerState, Odometry, Trajectory
-from actors.planner.primitives import END_REST, min_jerk
-from actors.planner.rappids import trajectory_message
+from actors.trajectory import END_REST, min_jerk, trajectory_message
 
 AIRBORNE = ("takeoff", "mission", "paused", "return")
 

@@ -6,34 +6,10 @@ from collections import Counter, deque
 
 import numpy as np
 
-from actors.controller.geometric import quat_to_matrix
 from actors.messages import DepthFrame, Odometry, Trajectory
 from actors.planner.rappids import PlannerConfig, Rappids
+from actors.poses import pose_at
 from runtime import Actor, Input, Output
-
-
-def _pose_matrix(position_m, orientation_wxyz) -> np.ndarray:
-    t = np.eye(4)
-    t[:3, :3] = quat_to_matrix(orientation_wxyz)
-    t[:3, 3] = position_m
-    return t
-
-
-def pose_at(history: deque[Odometry], stamp_ns: int) -> np.ndarray:
-    """world_from_body at `stamp_ns`: linear in position, normalised-linear in orientation between the
-    two estimates around it; the nearest end outside them."""
-    newer = next((o for o in history if o.stamp_ns >= stamp_ns), None)
-    older = next((o for o in reversed(history) if o.stamp_ns <= stamp_ns), None)
-    if newer is None or older is None or newer.stamp_ns == older.stamp_ns:
-        o = newer or older
-        return _pose_matrix(o.position_m, o.orientation_wxyz)
-    w = (stamp_ns - older.stamp_ns) / (newer.stamp_ns - older.stamp_ns)
-    q0, q1 = np.asarray(older.orientation_wxyz, float), np.asarray(newer.orientation_wxyz, float)
-    if q0 @ q1 < 0:
-        q1 = -q1
-    q = (1 - w) * q0 + w * q1
-    p = (1 - w) * np.asarray(older.position_m) + w * np.asarray(newer.position_m)
-    return _pose_matrix(p, q / np.linalg.norm(q))
 
 
 class PlannerActor(Actor):

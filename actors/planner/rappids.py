@@ -8,8 +8,8 @@ squared jerk, and a penalty for goals with little free view behind them, so that
 round a pole early instead of stopping in front of it). A candidate is input- and speed-checked only if
 it beats the best cost so far, and collision-checked against the frame's pyramids only if that passes.
 Here every candidate's primitive and cost are computed at once, the candidates are visited in order of
-cost, and the checks run on growing chunks of that order: the same rule with the fewest checks;
-`select_naive` is the one-candidate-at-a-time loop that must choose the same.
+cost, and the checks run on growing chunks of that order: the same rule with the fewest checks.
+`actors/planner/naive.py` is the one-candidate-at-a-time loop that must choose the same.
 
 With nothing new, the previous trajectory (checked when chosen; the world is taken as static) is
 followed while it lasts, then the vehicle brakes to a hover; at rest and still stuck for a few frames it
@@ -29,16 +29,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from actors.messages import CameraIntrinsics, Trajectory
-from actors.planner.primitives import (
-    END_BRAKE,
-    END_REST,
-    InputLimits,
-    Primitives,
-    input_feasible,
-    max_speed,
-    min_jerk,
-)
+from actors.planner.feasibility import InputLimits, input_feasible, max_speed
 from actors.planner.pyramids import PyramidSet, start_exit_time, surface_points, world_to_camera
+from actors.trajectory import END_BRAKE, END_REST, Primitives, min_jerk, trajectory_message
 
 
 @dataclass(frozen=True)
@@ -292,7 +285,7 @@ def open_beyond(
     return d
 
 
-def _checks(
+def passes_checks(
     prims: Primitives,
     pyramids: PyramidSet,
     camera_from_world: np.ndarray,
@@ -341,54 +334,13 @@ def select(
         checked += len(chunk)
         start += len(chunk)
         chunk_n *= 2  # the cheap ones failed: look further down the order in bigger batches
-        ok = _checks(prims.take(chunk), pyramids, world_from_camera, cfg, stats)
+        ok = passes_checks(prims.take(chunk), pyramids, world_from_camera, cfg, stats)
         if ok.any():
             return int(chunk[np.argmax(ok)])
     return -1
 
 
-def select_naive(
-    state: PlanState,
-    goals_w: np.ndarray,
-    durations: np.ndarray,
-    path: GlobalPath,
-    pyramids: PyramidSet,
-    world_from_camera: np.ndarray,
-    cfg: PlannerConfig,
-    stats: PlanStats,
-    open_beyond_m: np.ndarray | None = None,
-) -> int:
-    """The reference loop: one candidate at a time in sampled order, checked only if it beats the best."""
-    best, best_cost = -1, math.inf
-    for i in range(len(goals_w)):
-        prim = min_jerk(
-            state.position_m,
-            state.velocity_mps,
-            state.acceleration_mps2,
-            goals_w[i : i + 1],
-            durations[i : i + 1],
-        )
-        beyond = None if open_beyond_m is None else open_beyond_m[i : i + 1]
-        cost = float(candidate_costs(prim, path, cfg, beyond)[0])
-        if cost < best_cost and _checks(prim, pyramids, world_from_camera, cfg, stats)[0]:
-            best, best_cost = i, cost
-    return best
-
-
 # --------------------------------------------------------------------------- the planner
-
-
-def trajectory_message(
-    prims: Primitives, i: int, stamp_ns: int, start_ns: int, yaw_rad: float, kind: str
-) -> Trajectory:
-    return Trajectory(
-        stamp_ns=int(stamp_ns),
-        start_ns=int(start_ns),
-        durations_s=(float(prims.duration_s[i]),),
-        coeffs=np.array(prims.coeffs[i : i + 1]),
-        yaw_rad=float(yaw_rad),
-        kind=kind,
-    )
 
 
 class Rappids:

@@ -11,9 +11,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from actors.messages import CameraIntrinsics, Detections, Odometry
+from actors.poses import PoseTrack
 
 
 @dataclass(frozen=True)
@@ -76,32 +76,3 @@ class FlightData:
 
     def poses(self) -> PoseTrack:
         return PoseTrack(self.odometry)
-
-
-class PoseTrack:
-    """world_from_body at any stamp: linear in position, slerp in orientation, held at the ends."""
-
-    def __init__(self, odometry: list[Odometry]) -> None:
-        if not odometry:
-            raise ValueError("pose track: no odometry samples")
-        odometry = sorted(odometry, key=lambda o: o.stamp_ns)
-        self.t = np.array([o.stamp_ns for o in odometry], dtype=np.int64)
-        self.p = np.array([o.position_m for o in odometry], dtype=np.float64).reshape(-1, 3)
-        q = np.array([o.orientation_wxyz for o in odometry], dtype=np.float64).reshape(-1, 4)
-        self.rot = Rotation.from_quat(q[:, [1, 2, 3, 0]])  # scipy wants x, y, z, w
-        keep = np.concatenate([[True], np.diff(self.t) > 0])
-        self.t, self.p, self.rot = self.t[keep], self.p[keep], self.rot[np.flatnonzero(keep)]
-        self._slerp = Slerp(self.t.astype(np.float64), self.rot) if len(self.t) > 1 else None
-
-    def covers(self, stamp_ns: int, slack_ns: int = 0) -> bool:
-        return self.t[0] - slack_ns <= stamp_ns <= self.t[-1] + slack_ns
-
-    def world_from_body(self, stamp_ns: int) -> np.ndarray:
-        s = float(np.clip(stamp_ns, self.t[0], self.t[-1]))
-        m = np.eye(4)
-        if self._slerp is None:
-            m[:3, :3], m[:3, 3] = self.rot[0].as_matrix(), self.p[0]
-            return m
-        m[:3, :3] = self._slerp([s]).as_matrix()[0]
-        m[:3, 3] = [np.interp(s, self.t.astype(np.float64), self.p[:, i]) for i in range(3)]
-        return m

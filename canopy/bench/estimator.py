@@ -10,9 +10,9 @@ import numpy as np
 
 from actors.estimator.vio import Vio, VioConfig
 from actors.estimator.zupt import ZuptConfig
+from actors.frames import body_from_camera
 from actors.messages import CameraIntrinsics
 from canopy.bench import BenchResult
-from canopy.bench.planner import body_from_camera
 from sim.orchard_gen import build_orchard
 from sim.render import Renderer
 
