@@ -272,6 +272,22 @@ class PyramidSet:
         return ok
 
     # -- trajectories -------------------------------------------------------------------
+    def _near_field_first(
+        self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, failed: np.ndarray
+    ) -> np.ndarray:
+        """Check each trajectory up to the first time its depth reaches near_depth_m, marking those that
+        fail in `failed`; returns the times from which the pyramids take over."""
+        zc = coeffs_c[:, 2, :]
+        zn = zc.copy()
+        zn[:, 0] -= self.near_depth_m
+        cross = interval_roots(zn, t_from, t_to)
+        t_far = np.minimum(np.nanmin(np.where(np.isnan(cross), np.inf, cross), axis=1), t_to)
+        t_far = np.where(polyval(zc, t_from[:, None])[:, 0] >= self.near_depth_m, t_from, t_far)
+        has_near = t_far > t_from + 1e-9
+        if has_near.any():
+            failed[has_near] = ~self.near_free(coeffs_c[has_near], t_from[has_near], t_far[has_near])
+        return np.maximum(t_from, t_far)
+
     def trajectories_free(
         self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, max_pieces: int = 24
     ) -> np.ndarray:
@@ -285,32 +301,8 @@ class PyramidSet:
         if n == 0:
             return ~failed
         r = self.radius_m
-        zc = coeffs_c[:, 2, :]
-        # the near field first: up to the first time the depth reaches near_depth_m
-        zn = zc.copy()
-        zn[:, 0] -= self.near_depth_m
-        cross = interval_roots(zn, t_from, t_to)
-        t_far = np.minimum(np.nanmin(np.where(np.isnan(cross), np.inf, cross), axis=1), t_to)
-        t_far = np.where(polyval(zc, t_from[:, None])[:, 0] >= self.near_depth_m, t_from, t_far)
-        has_near = t_far > t_from + 1e-9
-        if has_near.any():
-            failed[has_near] = ~self.near_free(coeffs_c[has_near], t_from[has_near], t_far[has_near])
-        t_from = np.maximum(t_from, t_far)
-        dz = zc[:, 1:] * np.arange(1, zc.shape[1])
-        splits = interval_roots(dz, t_from, t_to)  # (K, D-2)
-        bounds = np.concatenate([t_from[:, None], np.sort(np.nan_to_num(splits, nan=np.inf), axis=1)], axis=1)
-        bounds = np.minimum(bounds, t_to[:, None])
-        bounds = np.concatenate([bounds, t_to[:, None]], axis=1)
-        ks, tas, tbs = [], [], []
-        for j in range(bounds.shape[1] - 1):
-            a, bnd = bounds[:, j], bounds[:, j + 1]
-            ok = (bnd - a > 1e-9) & ~failed
-            ks.append(np.nonzero(ok)[0])
-            tas.append(a[ok])
-            tbs.append(bnd[ok])
-        k = np.concatenate(ks)
-        ta = np.concatenate(tas)
-        tb = np.concatenate(tbs)
+        t_from = self._near_field_first(coeffs_c, t_from, t_to, failed)
+        k, ta, tb = _depth_monotone_pieces(coeffs_c[:, 2, :], t_from, t_to, failed)
         parent = np.full(len(k), -1)
         pieces = np.bincount(k, minlength=n)
         while len(k):
@@ -361,6 +353,26 @@ class PyramidSet:
             good = ~bad
             k, ta, tb, parent = ko[good], new_ta[good], new_tb[good], po[good]
         return ~failed
+
+
+def _depth_monotone_pieces(
+    zc: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, failed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """[t_from, t_to] of each trajectory not yet failed, cut where its depth (coefficients zc, (K, D))
+    turns, so that one end of each piece is its deepest point: (trajectory index, start, end) per piece."""
+    dz = zc[:, 1:] * np.arange(1, zc.shape[1])
+    splits = interval_roots(dz, t_from, t_to)  # (K, D-2)
+    bounds = np.concatenate([t_from[:, None], np.sort(np.nan_to_num(splits, nan=np.inf), axis=1)], axis=1)
+    bounds = np.minimum(bounds, t_to[:, None])
+    bounds = np.concatenate([bounds, t_to[:, None]], axis=1)
+    ks, tas, tbs = [], [], []
+    for j in range(bounds.shape[1] - 1):
+        a, bnd = bounds[:, j], bounds[:, j + 1]
+        ok = (bnd - a > 1e-9) & ~failed
+        ks.append(np.nonzero(ok)[0])
+        tas.append(a[ok])
+        tbs.append(bnd[ok])
+    return np.concatenate(ks), np.concatenate(tas), np.concatenate(tbs)
 
 
 def _backproject(depth_m: np.ndarray, k: CameraIntrinsics, keep: np.ndarray) -> np.ndarray:

@@ -417,32 +417,13 @@ class Rappids:
         if self.yaw_rad is None:
             self.yaw_rad = heading if math.isfinite(heading) else 0.0
         if self.path.done:
-            stats.decision = "done"
-            final = self.path.points[-1]
-            dist = float(np.linalg.norm(final - state.position_m))
-            T = max(cfg.duration_min_s, 2.0 * dist / max(cfg.max_speed_mps, 1e-3))
-            prim = min_jerk(
-                state.position_m, state.velocity_mps, state.acceleration_mps2, final[None], [T], END_REST
-            )
-            traj = None
-            if self.previous is None or self.previous.kind != "hover":
-                traj = trajectory_message(prim, 0, now_ns, state.stamp_ns, self.yaw_rad, "hover")
-                self.previous = traj
-            return self._finish(PlanResult(traj, stats))
+            return self._finish(self._hover_at_end(state, now_ns, stats))
         if math.isfinite(heading):
             self.yaw_rad = heading
             # the camera must look where the path goes before candidates there can be seen
             body_yaw = _yaw_of(world_from_camera)
             if abs((heading - body_yaw + math.pi) % (2 * math.pi) - math.pi) > cfg.max_yaw_error_rad:
-                stats.decision = "turn"
-                if (
-                    self.previous is not None
-                    and self.previous.kind == "brake"
-                    and self._remaining_s(now_ns) > 0
-                ):
-                    return self._finish(PlanResult(None, stats))
-                self.previous = self._brake(state, now_ns, heading)
-                return self._finish(PlanResult(self.previous, stats))
+                return self._finish(self._stop_to_turn(state, now_ns, heading, stats))
 
         pyramids = PyramidSet(
             depth_m,
@@ -486,9 +467,37 @@ class Rappids:
             traj = trajectory_message(prims, i, now_ns, state.stamp_ns, self.yaw_rad, "track")
             self.previous = traj
             return self._finish(PlanResult(traj, stats))
-        # Nothing new. The previous trajectory was checked against the frame it was chosen from and the
-        # world is taken as static, so it is followed while it lasts; when it runs out, brake. Stopped
-        # for a while (an obstacle too close to plan round in view): back off along the flown path.
+        return self._finish(self._nothing_new(state, now_ns, stats))
+
+    def _hover_at_end(self, state: PlanState, now_ns: int, stats: PlanStats) -> PlanResult:
+        """The path is done: go to its last point and stay (a new trajectory only once)."""
+        cfg = self.cfg
+        stats.decision = "done"
+        final = self.path.points[-1]
+        dist = float(np.linalg.norm(final - state.position_m))
+        T = max(cfg.duration_min_s, 2.0 * dist / max(cfg.max_speed_mps, 1e-3))
+        prim = min_jerk(
+            state.position_m, state.velocity_mps, state.acceleration_mps2, final[None], [T], END_REST
+        )
+        traj = None
+        if self.previous is None or self.previous.kind != "hover":
+            traj = trajectory_message(prim, 0, now_ns, state.stamp_ns, self.yaw_rad, "hover")
+            self.previous = traj
+        return PlanResult(traj, stats)
+
+    def _stop_to_turn(self, state: PlanState, now_ns: int, heading: float, stats: PlanStats) -> PlanResult:
+        """The camera looks too far off the path's heading: brake (once) and hold the new yaw."""
+        stats.decision = "turn"
+        if self.previous is not None and self.previous.kind == "brake" and self._remaining_s(now_ns) > 0:
+            return PlanResult(None, stats)
+        self.previous = self._brake(state, now_ns, heading)
+        return PlanResult(self.previous, stats)
+
+    def _nothing_new(self, state: PlanState, now_ns: int, stats: PlanStats) -> PlanResult:
+        """No candidate passed. The previous trajectory was checked against the frame it was chosen from
+        and the world is taken as static, so it is followed while it lasts; when it runs out, brake.
+        Stopped for a while (an obstacle too close to plan round in view): back off along the flown path."""
+        cfg = self.cfg
         self.stuck_frames += 1
         speed = float(np.linalg.norm(state.velocity_mps))
         if self.stuck_frames >= cfg.backoff_after_frames and speed < cfg.backoff_max_speed_mps:
@@ -497,16 +506,16 @@ class Rappids:
                 self.stuck_frames = 0
                 stats.decision = "backoff"
                 self.previous = back
-                return self._finish(PlanResult(back, stats))
+                return PlanResult(back, stats)
         remaining = self._remaining_s(now_ns)
         if self.previous is not None and (
             remaining >= cfg.keep_previous_min_s or (self.previous.kind == "brake" and remaining > 0)
         ):
             stats.decision = "keep" if self.previous.kind != "brake" else "brake"
-            return self._finish(PlanResult(None, stats))
+            return PlanResult(None, stats)
         stats.decision = "brake"
         self.previous = self._brake(state, now_ns, self.yaw_rad)
-        return self._finish(PlanResult(self.previous, stats))
+        return PlanResult(self.previous, stats)
 
     def _memorise(self, depth_m, intrinsics: CameraIntrinsics, world_from_camera: np.ndarray) -> None:
         """Keep this frame's near surface points (world frame) for the near-field checks that follow."""
