@@ -18,7 +18,7 @@ from actors.autopilot import px4
 from actors.messages import FlightControllerState, ImuSample, Odometry, RateThrustSetpoint
 from runtime import Actor, Graph, Input, SimClock
 from runtime.bytelink import MemoryLink
-from sim.flight_controller import FcConfig, SimFlightController
+from sim.flight_controller import FcConfig, SimFlightController, flown_mode
 from sim.quadrotor import Quadrotor, QuadrotorParams
 from sim.world import World
 
@@ -125,6 +125,23 @@ def test_same_trace_digest_twice(flight):
     assert again.trace_digest == result.trace_digest and again.end_ns == result.end_ns
     _, _, other_seed = fly(Plan(), seed=2)  # the IMU noise differs
     assert other_seed.trace_digest != result.trace_digest
+
+
+def test_requested_modes_map_to_the_three_it_flies():
+    """Every (main, sub) a DO_SET_MODE can carry, against the rule written out by number: offboard is
+    offboard, position and altitude control hold (no sticks), AUTO loiter or no sub mode holds, AUTO land
+    lands, anything else (manual, acro, stabilized, AUTO mission, RTL, takeoff, unknown) is refused."""
+    for main in range(-1, 12):
+        for sub in range(-1, 10):
+            if main == px4.MAIN_OFFBOARD:
+                want = "offboard"
+            elif main in (px4.MAIN_POSCTL, px4.MAIN_ALTCTL):
+                want = "hold"
+            elif main == px4.MAIN_AUTO:
+                want = {px4.SUB_AUTO_LOITER: "hold", px4.SUB_AUTO_LAND: "land", 0: "hold"}.get(sub)
+            else:
+                want = None
+            assert flown_mode(main, sub) == want, (main, sub)
 
 
 def test_offboard_refused_without_setpoints_then_failsafe_lands():
