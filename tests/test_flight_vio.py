@@ -1,5 +1,5 @@
 """The CI flight scenario (see test_flight.py) with the visual-inertial estimator: the same safety checks,
-and an ATE under 2% of the distance flown (all 10 seeds are in the issue 5 note)."""
+and an ATE under 2% of the distance flown."""
 
 import pytest
 from flight_scenario import check, flight
