@@ -9,7 +9,8 @@ import pytest
 from test_count_acceptance import ORANGE_COUNT, STEP_M
 from test_count_scenes import fly, row_of_five_flight, side_passes, small_orange_tree
 
-from actors.reconstruction.count import count_flight, write_outputs
+from actors.reconstruction.count import count_flight
+from actors.reconstruction.outputs import write_outputs
 
 pytest.importorskip("pycolmap")
 

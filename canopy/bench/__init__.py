@@ -12,6 +12,8 @@ import pkgutil
 from dataclasses import dataclass, field
 from typing import Any
 
+import canopy.bench as pkg
+
 
 @dataclass
 class BenchResult:
@@ -20,7 +22,6 @@ class BenchResult:
 
 
 def suites() -> list[str]:
-    import canopy.bench as pkg
 
     return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_"))
 

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from actors.detector.yolo import DetectorConfig, YoloDetector, decode, scaled_size
+from actors.reconstruction.count import CountConfig
 from canopy.bench import BenchResult
 
 REPO = Path(__file__).resolve().parents[2]
@@ -39,7 +40,6 @@ class Case:
 
 
 def _cases(quick: bool) -> list[Case]:
-    from actors.reconstruction.count import CountConfig
 
     low = CountConfig().tracker.low_thresh  # counting passes boxes down to the tracker's low threshold
     cases = [

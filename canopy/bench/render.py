@@ -17,11 +17,13 @@ import numpy as np
 from actors.messages import DepthFrame, FruitTruth, ImuSample, RgbFrame, StereoFrame
 from canopy.bench import BenchResult
 from runtime import Actor, Graph, Input, SimClock
+from runtime.bytelink import MemoryLink
 from sim.cameras import mount
 from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Renderer
 from sim.sensor_actors import CameraStream, SensorSuite, sensor_actors, world_from_body
 from sim.truth import TrueState
+from sim.world import World, WorldConfig
 
 SPECIES = "walnut"
 
@@ -86,12 +88,7 @@ def _run_scripted(renderer: Renderer, truth, suite: SensorSuite, sim_s: float) -
 
 
 def _run_world(orchard, renderer: Renderer, suite: SensorSuite, row_spacing_m: float, sim_s: float):
-    """The real-time factor of `sim.world.World` with every stream on, or (None, {}) without the module."""
-    try:
-        from runtime.bytelink import MemoryLink
-        from sim.world import World, WorldConfig
-    except ImportError:
-        return None, {}
+    """The real-time factor of `sim.world.World` with every stream on."""
     clock = SimClock()
     fc_end, _companion_end = MemoryLink.pair(clock, ("fc", "companion"))
     g = Graph("bench-render-world")
@@ -164,15 +161,12 @@ def run(quick: bool = False) -> BenchResult:
     world_rtf, world_counts = _run_world(orchard, renderer, suite, row_spacing, sim_s)
     scripted_rtf, counts = _run_scripted(renderer, truth, suite, sim_s)
     streams["imu"] = {"rate_hz": suite.imu.rate_hz, "samples": counts.get("imu", 0)}
-    rtf = world_rtf if world_rtf is not None else scripted_rtf
 
     figures = {
         "streams": streams,
         "raw_embree_rays_per_s": raw_rays_per_s,
-        "realtime_factor": rtf,
-        "realtime_world": "sim.world.World (idle on the alley floor) + every stream"
-        if world_rtf is not None
-        else "sensor actors on a scripted flight (no sim.world)",
+        "realtime_factor": world_rtf,
+        "realtime_world": "sim.world.World (idle on the alley floor) + every stream",
         "realtime_factor_scripted_flight": scripted_rtf,
         "orchard": {"species": SPECIES, "rows": rows, "trees_per_row": per_row, "faces": orchard.n_faces},
         "scene_build_s": scene_s,
@@ -194,7 +188,7 @@ def run(quick: bool = False) -> BenchResult:
                 f"{v['pixels_per_s'] / raw_rays_per_s:.2f} of raw rays/s; needs {v['rate_hz']:g} Hz",
             )
         )
-    rows_out.append(("real-time factor, world + all streams", f"{rtf:.2f}", "1.0 = real time"))
+    rows_out.append(("real-time factor, world + all streams", f"{world_rtf:.2f}", "1.0 = real time"))
     rows_out.append(("real-time factor, scripted flight", f"{scripted_rtf:.2f}", "2 m up along the alley"))
     rows_out.append(("embree scene build", f"{scene_s:.2f} s", f"{orchard.n_faces} faces"))
     return BenchResult(figures, rows_out)

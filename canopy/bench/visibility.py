@@ -10,6 +10,10 @@ from __future__ import annotations
 import time
 
 from canopy.bench import BenchResult
+from sim import paths
+from sim.cameras import make_rig
+from sim.orchard_gen import OrchardLayout, build_orchard
+from sim.visibility import ViewSet, VisibilityScene
 
 
 def _best(fn, repeats: int) -> float:
@@ -22,7 +26,6 @@ def _best(fn, repeats: int) -> float:
 
 
 def _orchard(n_trees: int, seed: int = 0):
-    from sim.orchard_gen import OrchardLayout, build_orchard
 
     rows = 1 if n_trees == 1 else 2
     layout = OrchardLayout(rows=rows, trees_per_row=n_trees // rows, tree_spacing_m=5.0, row_spacing_m=10.0)
@@ -30,9 +33,6 @@ def _orchard(n_trees: int, seed: int = 0):
 
 
 def _views(orchard, step_m: float):
-    from sim import paths
-    from sim.cameras import make_rig
-    from sim.visibility import ViewSet
 
     rig = make_rig("side_pair")
     path = paths.through_canopy(orchard, step_m=step_m)
@@ -40,7 +40,6 @@ def _views(orchard, step_m: float):
 
 
 def run(quick: bool = False) -> BenchResult:
-    from sim.visibility import VisibilityScene
 
     repeats = 2 if quick else 3
     n_main = 4 if quick else 10

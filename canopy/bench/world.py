@@ -16,6 +16,7 @@ from canopy.bench import BenchResult
 from runtime import Actor, Graph, SimClock
 from runtime.bytelink import ByteLink, MemoryLink
 from sim.collision import CollisionIndex, CollisionMonitor
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.quadrotor import Quadrotor, QuadrotorParams
 from sim.rate_control import RateController
 from sim.world import World, WorldConfig
@@ -73,7 +74,6 @@ def _flight(duration_s: float, index: CollisionIndex | None, start) -> tuple[flo
 
 
 def run(quick: bool = False) -> BenchResult:
-    from sim.orchard_gen import OrchardLayout, build_orchard
 
     steps = _physics_steps_per_s(5_000 if quick else 30_000)
     orchard = build_orchard(OrchardLayout(species="walnut", rows=2, trees_per_row=2 if quick else 3), seed=1)
