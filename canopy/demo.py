@@ -367,8 +367,8 @@ def count(
     import pycolmap
 
     from actors.reconstruction.count import CountConfig, count_flight
-    from actors.reconstruction.flight import trees_from_mission
-    from actors.reconstruction.flight_dir import load_flight_log, truth_to_dict
+    from actors.reconstruction.flight_data import trees_from_mission
+    from actors.reconstruction.flight_log import load_flight_log, truth_to_dict
     from actors.reconstruction.outputs import write_outputs
     from actors.reconstruction.score import FruitTable, score, visible_truth
     from sim.species import get_species

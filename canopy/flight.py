@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from actors.autopilot.protocol import AutopilotConfig
-from actors.flight.manager import ManagerConfig
+from actors.flight_manager.manager import ManagerConfig
 from actors.messages import (
     DepthFrame,
     Event,

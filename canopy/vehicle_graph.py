@@ -17,8 +17,8 @@ from actors.controller.actor import ControllerActor
 from actors.controller.geometric import ControllerConfig
 from actors.estimator.actor import Estimator
 from actors.estimator.vio import VioConfig
-from actors.flight.actor import FlightManagerActor
-from actors.flight.manager import ManagerConfig
+from actors.flight_manager.actor import FlightManagerActor
+from actors.flight_manager.manager import ManagerConfig
 from actors.mission import Mission
 from actors.planner.actor import PlannerActor
 from actors.planner.rappids import PlannerConfig

@@ -19,7 +19,7 @@ from test_count_scenes import fly, row_of_five_flight, side_passes, small_orange
 from actors.messages import Detections, Event, FruitCount, Odometry, RgbFrame
 from actors.reconstruction.actor import ReconstructionActor
 from actors.reconstruction.count import CountConfig, count_flight
-from actors.reconstruction.flight_dir import save_flight_dir
+from actors.reconstruction.flight_log import save_flight_dir
 from actors.reconstruction.score import score, visible_truth
 from actors.reconstruction.triangulate import TriangulationConfig
 from canopy.cli import main

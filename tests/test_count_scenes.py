@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from actors.messages import Detections, FruitTruth, Odometry
-from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeRef
+from actors.reconstruction.flight_data import CameraInfo, FlightData, FrameRef, TreeRef
 from actors.reconstruction.score import FruitTable
 from sim.cameras import make_rig
 from sim.orchard import PART_FRUIT, Orchard

@@ -12,7 +12,7 @@ from test_render_scenes import fruit, quad
 
 import actors.messages as M
 from actors.messages import CameraIntrinsics, FruitTruth, Odometry
-from actors.reconstruction.flight_dir import load_flight_truth, load_truth, truth_to_dict
+from actors.reconstruction.flight_log import load_flight_truth, load_truth, truth_to_dict
 from actors.reconstruction.score import FruitTable
 from actors.recorder import codec
 from actors.recorder.mcap_writer import McapLogWriter

@@ -13,7 +13,7 @@ import numpy as np
 
 from actors.messages import Detections, Event, FruitCount, Odometry, RgbFrame
 from actors.reconstruction.count import CountConfig, CountError, count_flight
-from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeRef
+from actors.reconstruction.flight_data import CameraInfo, FlightData, FrameRef, TreeRef
 from actors.reconstruction.outputs import write_outputs
 from runtime import Actor, Input, Output
 

@@ -17,7 +17,7 @@ import numpy as np
 from actors.messages import Detections, Tracks
 from actors.reconstruction.assign import assign_trees
 from actors.reconstruction.cluster import Clusters, cluster_landmarks, seen_views
-from actors.reconstruction.flight import FlightData
+from actors.reconstruction.flight_data import FlightData
 from actors.reconstruction.fruit_pixels import flight_fruit_pixels
 from actors.reconstruction.triangulate import (
     FrameObservations,

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from actors.messages import Detections, Tracks
-from actors.reconstruction.flight import FrameRef
+from actors.reconstruction.flight_data import FrameRef
 
 _BINS = (30, 16, 16)  # hue, saturation, value
 _TOPS = (180, 256, 256)  # OpenCV's 8-bit hue runs to 180

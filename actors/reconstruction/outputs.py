@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from actors.reconstruction.count import CountResult
-from actors.reconstruction.flight import FlightData
+from actors.reconstruction.flight_data import FlightData
 
 _TREE_COLOURS = np.array(
     [

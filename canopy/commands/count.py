@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="count fruit after a flight (detector, ByteTrack, COLMAP, DBSCAN, trees)",
         description=__doc__.split("\n\n", 1)[1]
         + " A flight directory holds flight.json (cameras, frames, odometry, trees), frames/ and optionally "
-        "detections.json; see actors/reconstruction/flight_dir.py.",
+        "detections.json; see actors/reconstruction/flight_log.py.",
     )
     p.add_argument("flight", type=Path, metavar="FLIGHT_DIR_OR_LOG", help="flight directory or .mcap log")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
@@ -52,8 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _flight(args: argparse.Namespace):
     """The options checked, and the flight loaded with the mission's trees."""
     from actors.mission import MissionError
-    from actors.reconstruction.flight import trees_from_mission
-    from actors.reconstruction.flight_dir import FlightFormatError, load_flight
+    from actors.reconstruction.flight_data import trees_from_mission
+    from actors.reconstruction.flight_log import FlightFormatError, load_flight
 
     if not args.flight.exists():
         raise UsageError(f"flight {args.flight} does not exist")
@@ -116,7 +116,7 @@ def main(args: argparse.Namespace) -> int:
     import pycolmap
 
     from actors.reconstruction.count import CountConfig
-    from actors.reconstruction.flight_dir import load_truth
+    from actors.reconstruction.flight_log import load_truth
     from actors.reconstruction.outputs import write_outputs
     from actors.reconstruction.score import score, visible_truth
 

@@ -62,7 +62,7 @@ def _names(raw, where: Path) -> dict[int, str]:
     raise DataError(f"{where}: `names` must be a list or a dict {{id: name}}, got {type(raw).__name__}")
 
 
-def _collect(entry: str, root: Path, where: Path, key: str) -> list[Path]:
+def _images_of_entry(entry: str, root: Path, where: Path, key: str) -> list[Path]:
     p = Path(entry)
     p = p if p.is_absolute() else root / p
     if p.is_dir():
@@ -106,7 +106,7 @@ def load_spec(yaml_path: str | os.PathLike) -> DataSpec:
         splits[key], scales[key] = [], []
         for e in entries:
             path, scale = _entry(e, yp, key)
-            found = _collect(path, root, yp, key)
+            found = _images_of_entry(path, root, yp, key)
             splits[key] += found
             scales[key] += [scale] * len(found)
     return DataSpec(yp, _names(raw["names"], yp), splits, scales)

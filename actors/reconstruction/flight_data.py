@@ -1,7 +1,7 @@
 """What counting gets from a flight, and nothing more: frames, poses, camera config, the mission's trees.
 
 `FlightData` is the in-memory form that every source fills: the reconstruction actor (from its input
-streams), a flight directory (`flight_dir.py`) and the MCAP flight log reader. It never holds the
+streams), a flight directory and the MCAP flight log (`flight_log.py`). It never holds the
 orchard's fruit table; simulation truth for scoring travels separately (`score.py`).
 """
 

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from actors.messages import CameraIntrinsics, Detections, FruitTruth, Odometry, RgbFrame
-from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeRef
+from actors.reconstruction.flight_data import CameraInfo, FlightData, FrameRef, TreeRef
 from actors.reconstruction.score import FlightTruth, FruitTable
 
 SCHEMA = "canopy.flight/1"

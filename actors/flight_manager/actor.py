@@ -1,4 +1,4 @@
-"""The flight manager actor: runs the phases of `actors.flight.manager` at 20 Hz.
+"""The flight manager actor: runs the phases of `actors.flight_manager.manager` at 20 Hz.
 
 It is the only source of trajectories for the controller (the planner's pass through it in the
 mission) and the only sender of requests to the autopilot link. Operator commands arrive on
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from actors.flight.manager import AIRBORNE, FlightManager, ManagerConfig, hover
+from actors.flight_manager.manager import AIRBORNE, FlightManager, ManagerConfig, hover
 from actors.messages import AutopilotRequest, Command, Event, FlightControllerState, Odometry, Trajectory
 from runtime import Actor, Input, Output, s_to_ns
 
