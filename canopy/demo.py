@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from canopy.commands.detect import FLIGHT_UPSCALE
+from actors.detector.factory import FLIGHT_UPSCALE
+from sim.orchard_gen import OrchardLayout
 
 RGB_HFOV_DEG = 90.0  # the D455 colour camera the simulated flight renders
 
@@ -46,11 +47,9 @@ class DemoConfig:
     """Sizes of one demo run; `quick()` is the CI version."""
 
     seed: int = 0
-    species: str = "apple"
-    rows: int = 2
-    trees_per_row: int = 3
-    tree_spacing_m: float = 4.0
-    row_spacing_m: float = 6.0
+    layout: OrchardLayout = OrchardLayout(
+        species="apple", rows=2, trees_per_row=3, tree_spacing_m=4.0, row_spacing_m=6.0
+    )
     study_blocks: int = 2
     study_heights_m: tuple[float, ...] = (1.5, 2.0, 2.5, 3.0)
     study_rigs: tuple[str, ...] = ("front", "side_pair")
@@ -74,7 +73,7 @@ class DemoConfig:
     @classmethod
     def quick_config(cls, **kw) -> DemoConfig:
         base = dict(
-            trees_per_row=1,
+            layout=replace(cls.layout, trees_per_row=1),
             study_blocks=1,
             study_heights_m=(1.5, 2.0),  # low: takeoff and landing are most of a short flight
             study_step_m=1.0,
@@ -124,13 +123,7 @@ def heights_config(cfg: DemoConfig):
     from sim.studies import CameraConfig, HeightsConfig, OrchardConfig
 
     return HeightsConfig(
-        orchard=OrchardConfig(
-            species=cfg.species,
-            rows=cfg.rows,
-            trees_per_row=cfg.trees_per_row,
-            row_spacing_m=cfg.row_spacing_m,
-            tree_spacing_m=cfg.tree_spacing_m,
-        ),
+        orchard=OrchardConfig(cfg.layout),
         camera=CameraConfig(
             hfov_deg=RGB_HFOV_DEG,
             vfov_deg=cfg.vfov_deg,
@@ -260,11 +253,7 @@ def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tu
         log.unlink()
     opts = FlightOptions(
         seed=cfg.seed,
-        species=cfg.species,
-        rows=cfg.rows,
-        trees_per_row=cfg.trees_per_row,
-        tree_spacing_m=cfg.tree_spacing_m,
-        row_spacing_m=cfg.row_spacing_m,
+        layout=cfg.layout,
         height_m=mission.height_m,
         rig=mission.rig,
         mission=str(mission_path),
@@ -355,6 +344,21 @@ def detection_quality(detections: dict, frame_truth: list, iou_min: float = 0.5)
     }
 
 
+def _model_detector(cfg: DemoConfig, config, info: dict[str, Any]) -> Callable:
+    """The ONNX detector's `detect` for the demo's frames; what it is goes into `info`."""
+    from actors.detector.factory import default_model, flight_detector
+    from canopy.errors import UsageError
+
+    conf = config.tracker.low_thresh if cfg.conf_threshold is None else cfg.conf_threshold
+    try:
+        model = Path(cfg.model) if cfg.model else default_model()
+        yolo = flight_detector(model, conf, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale)
+    except ValueError as exc:  # a missing or malformed model (ModelError), a bad upscale
+        raise UsageError(str(exc)) from None
+    info.update(model=str(model), conf_threshold=yolo.config.conf_threshold, input_hw=list(yolo.input_hw))
+    return yolo.detect
+
+
 def count(
     cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None, count_dir: str = "count"
 ) -> tuple[dict, dict]:
@@ -362,10 +366,11 @@ def count(
     counting never saw. Returns count.json's content and the arrays for the plots."""
     import pycolmap
 
-    from actors.reconstruction.count import CountConfig, count_flight, run_detector, write_outputs
-    from actors.reconstruction.flight_dir import load_flight_log, truth_to_dict
+    from actors.reconstruction.count import CountConfig, count_flight
+    from actors.reconstruction.flight_data import trees_from_mission
+    from actors.reconstruction.flight_log import load_flight_log, truth_to_dict
+    from actors.reconstruction.outputs import write_outputs
     from actors.reconstruction.score import FruitTable, score, visible_truth
-    from canopy.commands.count import _trees_from_mission
     from sim.species import get_species
 
     pycolmap.logging.minloglevel = 2
@@ -381,34 +386,28 @@ def count(
     log = out / "flight.mcap"
     t0 = time.perf_counter()
     progress("reading the log", 0, 1)
-    flight = load_flight_log(log, _trees_from_mission(mission_path))
+    flight = load_flight_log(log, trees_from_mission(mission_path))
     frame_truth = log_fruit_truth(log)  # for the ideal detector and for scoring only
     progress("reading the log", 1, 1)
     read_s = time.perf_counter() - t0
     if not flight.frames:
         raise DemoError(f"{log}: the flight recorded no RGB frames")
+    radius = get_species(cfg.layout.species).fruit.radius_m  # the species' typical fruit, not the fruit table
+    config = CountConfig(fruit_radius_m=radius)
     detector: dict[str, Any] = {"kind": cfg.detector}
-    t1 = time.perf_counter()
+    timings: dict[str, float] = {"read_log": read_s}
+    detect = None
     if cfg.detector == "ideal":
+        t1 = time.perf_counter()
         flight.detections = ideal_detections(frame_truth)
+        timings["detector"] = time.perf_counter() - t1
         detector["model"] = "the renderer's fruit boxes (FruitTruth), score 0.9"
     else:
-        from canopy.commands.detect import default_model, flight_detector
+        detect = _model_detector(cfg, config, detector)
 
-        model = Path(cfg.model) if cfg.model else default_model()
-        yolo = flight_detector(
-            model, cfg.conf_threshold, max(cfg.rgb_width, cfg.rgb_height), cfg.detector_upscale
-        )
-        flight.detections = run_detector(flight, yolo.detect, progress)
-        detector.update(
-            model=str(model), conf_threshold=yolo.config.conf_threshold, input_hw=list(yolo.input_hw)
-        )
-    detect_s = time.perf_counter() - t1
-    detector.update(detection_quality(flight.detections, frame_truth))
-
-    radius = get_species(cfg.species).fruit.radius_m  # the species' typical fruit, not the fruit table
-    result = count_flight(flight, CountConfig(fruit_radius_m=radius), None, progress)
-    result.timings_s = {"read_log": read_s, "detector": detect_s, **result.timings_s}
+    result = count_flight(flight, config, detect, progress)
+    result.timings_s = {**timings, **result.timings_s}
+    detector.update(detection_quality(result.detections, frame_truth))
 
     # Scoring, after the count: the orchard's fruit table and the recorded fruit truth.
     table = FruitTable(orchard.fruit_id, orchard.fruit_center, orchard.fruit_radius, orchard.fruit_tree)
@@ -439,7 +438,7 @@ def plot_landmarks(plot: dict, summary: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.reconstruction.count import tree_colour
+    from actors.reconstruction.outputs import tree_colour
 
     cams, lm = np.asarray(plot["cameras"]).reshape(-1, 3), np.asarray(plot["landmarks"]).reshape(-1, 3)
     fx, ft = np.asarray(plot["fruit_xyz"]).reshape(-1, 3), np.asarray(plot["fruit_tree"])
@@ -675,13 +674,13 @@ def run_demo(cfg: DemoConfig, out: Path, console=None) -> dict:
         with times.stage("orchard"):
             orchard = build_demo_orchard(cfg)
         summary["orchard"] = {
-            "species": cfg.species,
-            "rows": cfg.rows,
+            "species": cfg.layout.species,
+            "rows": cfg.layout.rows,
             "trees": len(orchard.trees),
             "fruit": int(len(orchard.fruit_id)),
             "faces": int(orchard.n_faces),
-            "tree_spacing_m": cfg.tree_spacing_m,
-            "row_spacing_m": cfg.row_spacing_m,
+            "tree_spacing_m": cfg.layout.tree_spacing_m,
+            "row_spacing_m": cfg.layout.row_spacing_m,
         }
         stage_done("orchard", task)
 

@@ -16,17 +16,18 @@ from pathlib import Path
 import numpy as np
 
 from actors.autopilot.protocol import AutopilotConfig
-from actors.flight.manager import ManagerConfig
+from actors.flight_manager.manager import ManagerConfig
 from actors.messages import Odometry
 from actors.mission import Mission
 from actors.planner.rappids import PlannerConfig
+from actors.reconstruction.align import ate_aligned_rmse_m
 from canopy.vehicle_graph import SensorPorts, VehicleSettings, add_recorder, add_vehicle
 from runtime import Actor, Graph, Input, SimClock, WallClock, derive_rng
 from runtime.bytelink import MemoryLink
 from sim.cameras import make_rig
 from sim.obstacles import Obstacle, place_obstacles, with_obstacles
 from sim.orchard import Orchard
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.paths import mission_from_path, row_line
 from sim.quadrotor import QuadrotorParams
 from sim.render import Renderer
@@ -36,12 +37,8 @@ from sim.world import World, WorldConfig
 
 @dataclass(frozen=True)
 class FlightOptions:
-    seed: int = 0
-    species: str = "walnut"
-    rows: int = 2
-    trees_per_row: int = 3
-    tree_spacing_m: float = 5.0
-    row_spacing_m: float = 6.0
+    seed: int = 0  # the orchard's, the sensors' and the graph's
+    layout: OrchardLayout = OrchardLayout(rows=2, trees_per_row=3, tree_spacing_m=5.0, row_spacing_m=6.0)
     height_m: float = 2.0
     rig: str = "front"
     mission: str | None = None  # a mission file instead of a straight line down the first row gap
@@ -65,14 +62,7 @@ class Scene:
 
 
 def make_scene(opts: FlightOptions) -> Scene:
-    orchard = build_orchard(
-        rows=opts.rows,
-        trees_per_row=opts.trees_per_row,
-        tree_spacing_m=opts.tree_spacing_m,
-        row_spacing_m=opts.row_spacing_m,
-        species=opts.species,
-        seed=opts.seed,
-    )
+    orchard = build_orchard(opts.layout, opts.seed)
     if opts.mission:
         mission = Mission.load(opts.mission)
     else:
@@ -213,6 +203,7 @@ def summarize(opts: FlightOptions, scene: Scene, parts: dict, result, wall_s: fl
     mission_end = next((t for t, p in phases if p == "landing"), None)
     complete = manager.mission_complete
     err = np.array([e[1:] for e in probe.errors]) if probe.errors else np.zeros((0, 3))
+    est = np.array([p[1:] for p in probe.positions]).reshape(-1, 3)
     stamps = np.array([e[0] for e in probe.errors], dtype=np.int64)
     takeoff = next((t for t, p in phases if p == "takeoff"), None)
     airborne = (stamps >= (takeoff or 0)) & (stamps <= (mission_end or np.iinfo(np.int64).max))
@@ -233,6 +224,7 @@ def summarize(opts: FlightOptions, scene: Scene, parts: dict, result, wall_s: fl
         "min_clearance_m": None if not np.isfinite(world.min_clearance_m) else float(world.min_clearance_m),
         "distance_m": float(world.distance_m),
         "ate_rmse_m": _rmse(np.linalg.norm(err, axis=1)) if len(err) else None,
+        "ate_aligned_rmse_m": ate_aligned_rmse_m(est, est - err),  # after the yaw + offset fit
         "ate_max_m": float(np.max(np.linalg.norm(err, axis=1))) if len(err) else None,
         "ate_airborne_rmse_m": _rmse(np.linalg.norm(err[airborne], axis=1)) if airborne.any() else None,
         "duration_s": duration,

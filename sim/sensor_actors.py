@@ -13,9 +13,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from actors.messages import CameraIntrinsics, DepthFrame, FruitTruth, ImuSample, RgbFrame, StereoFrame
+from actors.poses import pose_matrix
 from runtime import Actor, Output
 from sim.cameras import mount
-from sim.imu import ImuConfig, ImuModel, quat_to_matrix
+from sim.imu import ImuConfig, ImuModel
 from sim.render import D455_BASELINE_M, DepthModel, Lighting, Renderer
 from sim.truth import TrueState
 
@@ -23,10 +24,7 @@ Truth = Callable[[int], TrueState]
 
 
 def world_from_body(state: TrueState) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3] = quat_to_matrix(state.orientation_wxyz)
-    m[:3, 3] = state.position_m
-    return m
+    return pose_matrix(state.position_m, state.orientation_wxyz)
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,7 +99,9 @@ class RgbCameraActor(_Camera):
         t, pose, seed = self._pose_and_seed()
         out = await self.clock.run_blocking(self._render, pose, seed)
         await self.rgb.send(RgbFrame(t, self.name, out.image, self.intrinsics, self.body_from_camera))
-        await self.fruit.send(FruitTruth(t, self.name, out.fruit_ids, out.boxes_xyxy))
+        v = out.visible
+        seen = (v.fruit_ids, v.share, v.disc_px, v.range_m)
+        await self.fruit.send(FruitTruth(t, self.name, out.fruit_ids, out.boxes_xyxy, *seen))
 
 
 class DepthCameraActor(_Camera):

@@ -13,13 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from actors.messages import Detections, FruitTruth, Odometry
-from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeRef
+from actors.reconstruction.flight_data import CameraInfo, FlightData, FrameRef, TreeRef
 from actors.reconstruction.score import FruitTable
 from sim.cameras import make_rig
 from sim.orchard import PART_FRUIT, Orchard
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.paths import body_poses
-from sim.render import Renderer
+from sim.render import FruitVisibility, Renderer
 
 
 @dataclass
@@ -85,12 +85,15 @@ def fly(
         wc = pose @ cam.body_from_camera
         if render_images:
             out = renderer.render_rgb(wc, intr, rng=rng)
-            ids, boxes, image = out.fruit_ids, out.boxes_xyxy, out.image
+            ids, boxes, image, vis = out.fruit_ids, out.boxes_xyxy, out.image, out.visible
             frames.append(FrameRef(stamp, cam.name, lambda image=image: image, f"{k:06d}"))
         else:
-            ids, boxes = truth_only(renderer, wc, intr)
+            vis = truth_only(renderer, wc, intr)
+            keep = vis.share >= 0.25
+            ids, boxes = vis.fruit_ids[keep], vis.boxes_xyxy[keep]
             frames.append(FrameRef(stamp, cam.name, None, f"{k:06d}"))
-        truth.append(FruitTruth(stamp, cam.name, ids, boxes))
+        seen = (vis.fruit_ids, vis.share, vis.disc_px, vis.range_m)
+        truth.append(FruitTruth(stamp, cam.name, ids, boxes, *seen))
         dets[(cam.name, stamp)] = Detections(
             stamp,
             cam.name,
@@ -109,15 +112,14 @@ def fly(
     return SimFlight(flight, table, truth, orchard)
 
 
-def truth_only(renderer: Renderer, wc: np.ndarray, intr) -> tuple[np.ndarray, np.ndarray]:
-    """FruitTruth without shading: primary rays, the fruit-id buffer, the 25% rule."""
+def truth_only(renderer: Renderer, wc: np.ndarray, intr) -> FruitVisibility:
+    """Fruit truth without shading: primary rays, the fruit-id buffer, every fruit showing a pixel."""
     hits = renderer.cast(wc, intr)
     if "prim" in inspect.signature(renderer.fruit_index_image).parameters:
         fruit_img = renderer.fruit_index_image(hits.prim.reshape(hits.shape))
     else:
         fruit_img = renderer.fruit_index_image(hits)
-    ids, boxes, _ = renderer.fruit_truth(wc, intr, fruit_img)
-    return ids, boxes
+    return renderer.fruit_visibility(wc, intr, fruit_img)
 
 
 def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z_m: float = 1.4) -> Orchard:
@@ -127,7 +129,7 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
     `n_fruit` that a coarse pass sees from several poses and that do not touch each other.
     """
     orch = build_orchard(
-        1, 1, species="orange", seed=seed, jitter_m=0.0, height_m=2.5, trunk_height_m=0.6,
+        OrchardLayout(species="orange", jitter_m=0.0), seed, height_m=2.5, trunk_height_m=0.6,
         fruit_count=3 * n_fruit, leaf_density=0.15, ground_margin_m=3.0,
     )  # fmt: skip
     pts, yaw = side_passes((-1.2, 1.2), 0.0, offset_m, z_m, 0.3)
@@ -150,9 +152,11 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
 
 
 def row_of_five_flight(seed: int, width: int, height: int, step_m: float, render_images: bool = False):
-    """Issue 6 (b)'s scene: a row of 5 orange trees, the out-bound pass through the canopy beside them."""
+    """The counting acceptance's scene (b): a row of 5 orange trees, the out-bound pass through the canopy
+    beside them."""
     orch = build_orchard(
-        1, 5, tree_spacing_m=2.6, species="orange", seed=seed, jitter_m=0.2, height_m=2.5, trunk_height_m=0.6,
+        OrchardLayout(species="orange", trees_per_row=5, tree_spacing_m=2.6, jitter_m=0.2), seed,
+        height_m=2.5, trunk_height_m=0.6,
         fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
     )  # fmt: skip
     xs = [t.trunk_xy[0] for t in orch.trees]

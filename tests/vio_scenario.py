@@ -6,18 +6,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from actors.frames import quat_from_matrix
+from actors.frames import body_from_camera, quat_from_matrix
 from actors.messages import CameraIntrinsics
 from runtime import derive_rng
 from sim.imu import ImuConfig, ImuModel, ImuNoise
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Renderer
 from sim.truth import TrueState
 
-# Camera axes in the body (FLU): x right = -y_b, y down = -z_b, z forward = x_b.
-BODY_FROM_CAMERA = np.eye(4)
-BODY_FROM_CAMERA[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-BODY_FROM_CAMERA[:3, 3] = [0.08, 0.0, 0.02]
+BODY_FROM_CAMERA = body_from_camera((0.08, 0.0, 0.02))
 
 
 def euler_matrix(roll, pitch, yaw):
@@ -72,7 +69,8 @@ class Motion:
 
 
 def make_flight(seed=0, duration_s=8.0, noise=True, image_hz=15.0, imu_hz=400.0, width=320, height=240):
-    orchard = build_orchard(rows=2, trees_per_row=5, seed=seed, tree_spacing_m=5.0, row_spacing_m=6.0)
+    layout = OrchardLayout(rows=2, trees_per_row=5, tree_spacing_m=5.0, row_spacing_m=6.0)
+    orchard = build_orchard(layout, seed)
     renderer = Renderer(orchard, seed=seed)
     motion = Motion(start=np.array([-1.0, 3.0, 2.0]))
     intr = CameraIntrinsics.from_fov(width, height, 87.0, 58.0)

@@ -8,8 +8,8 @@ squared jerk, and a penalty for goals with little free view behind them, so that
 round a pole early instead of stopping in front of it). A candidate is input- and speed-checked only if
 it beats the best cost so far, and collision-checked against the frame's pyramids only if that passes.
 Here every candidate's primitive and cost are computed at once, the candidates are visited in order of
-cost, and the checks run on growing chunks of that order: the same rule with the fewest checks;
-`select_naive` is the one-candidate-at-a-time loop that must choose the same.
+cost, and the checks run on growing chunks of that order: the same rule with the fewest checks.
+`actors/planner/naive.py` is the one-candidate-at-a-time loop that must choose the same.
 
 With nothing new, the previous trajectory (checked when chosen; the world is taken as static) is
 followed while it lasts, then the vehicle brakes to a hover; at rest and still stuck for a few frames it
@@ -29,16 +29,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from actors.messages import CameraIntrinsics, Trajectory
-from actors.planner.primitives import (
-    END_BRAKE,
-    END_REST,
-    InputLimits,
-    Primitives,
-    input_feasible,
-    max_speed,
-    min_jerk,
-)
+from actors.planner.feasibility import InputLimits, input_feasible, max_speed
 from actors.planner.pyramids import PyramidSet, start_exit_time, surface_points, world_to_camera
+from actors.trajectory import END_BRAKE, END_REST, Primitives, min_jerk, trajectory_message
 from runtime.config_schema import setting
 
 
@@ -297,7 +290,7 @@ def open_beyond(
     return d
 
 
-def _checks(
+def passes_checks(
     prims: Primitives,
     pyramids: PyramidSet,
     camera_from_world: np.ndarray,
@@ -346,54 +339,13 @@ def select(
         checked += len(chunk)
         start += len(chunk)
         chunk_n *= 2  # the cheap ones failed: look further down the order in bigger batches
-        ok = _checks(prims.take(chunk), pyramids, world_from_camera, cfg, stats)
+        ok = passes_checks(prims.take(chunk), pyramids, world_from_camera, cfg, stats)
         if ok.any():
             return int(chunk[np.argmax(ok)])
     return -1
 
 
-def select_naive(
-    state: PlanState,
-    goals_w: np.ndarray,
-    durations: np.ndarray,
-    path: GlobalPath,
-    pyramids: PyramidSet,
-    world_from_camera: np.ndarray,
-    cfg: PlannerConfig,
-    stats: PlanStats,
-    open_beyond_m: np.ndarray | None = None,
-) -> int:
-    """The reference loop: one candidate at a time in sampled order, checked only if it beats the best."""
-    best, best_cost = -1, math.inf
-    for i in range(len(goals_w)):
-        prim = min_jerk(
-            state.position_m,
-            state.velocity_mps,
-            state.acceleration_mps2,
-            goals_w[i : i + 1],
-            durations[i : i + 1],
-        )
-        beyond = None if open_beyond_m is None else open_beyond_m[i : i + 1]
-        cost = float(candidate_costs(prim, path, cfg, beyond)[0])
-        if cost < best_cost and _checks(prim, pyramids, world_from_camera, cfg, stats)[0]:
-            best, best_cost = i, cost
-    return best
-
-
 # --------------------------------------------------------------------------- the planner
-
-
-def trajectory_message(
-    prims: Primitives, i: int, stamp_ns: int, start_ns: int, yaw_rad: float, kind: str
-) -> Trajectory:
-    return Trajectory(
-        stamp_ns=int(stamp_ns),
-        start_ns=int(start_ns),
-        durations_s=(float(prims.duration_s[i]),),
-        coeffs=np.array(prims.coeffs[i : i + 1]),
-        yaw_rad=float(yaw_rad),
-        kind=kind,
-    )
 
 
 class Rappids:
@@ -470,32 +422,13 @@ class Rappids:
         if self.yaw_rad is None:
             self.yaw_rad = heading if math.isfinite(heading) else 0.0
         if self.path.done:
-            stats.decision = "done"
-            final = self.path.points[-1]
-            dist = float(np.linalg.norm(final - state.position_m))
-            T = max(cfg.duration_min_s, 2.0 * dist / max(cfg.max_speed_mps, 1e-3))
-            prim = min_jerk(
-                state.position_m, state.velocity_mps, state.acceleration_mps2, final[None], [T], END_REST
-            )
-            traj = None
-            if self.previous is None or self.previous.kind != "hover":
-                traj = trajectory_message(prim, 0, now_ns, state.stamp_ns, self.yaw_rad, "hover")
-                self.previous = traj
-            return self._finish(PlanResult(traj, stats))
+            return self._finish(self._hover_at_end(state, now_ns, stats))
         if math.isfinite(heading):
             self.yaw_rad = heading
             # the camera must look where the path goes before candidates there can be seen
             body_yaw = _yaw_of(world_from_camera)
             if abs((heading - body_yaw + math.pi) % (2 * math.pi) - math.pi) > cfg.max_yaw_error_rad:
-                stats.decision = "turn"
-                if (
-                    self.previous is not None
-                    and self.previous.kind == "brake"
-                    and self._remaining_s(now_ns) > 0
-                ):
-                    return self._finish(PlanResult(None, stats))
-                self.previous = self._brake(state, now_ns, heading)
-                return self._finish(PlanResult(self.previous, stats))
+                return self._finish(self._stop_to_turn(state, now_ns, heading, stats))
 
         pyramids = PyramidSet(
             depth_m,
@@ -539,9 +472,37 @@ class Rappids:
             traj = trajectory_message(prims, i, now_ns, state.stamp_ns, self.yaw_rad, "track")
             self.previous = traj
             return self._finish(PlanResult(traj, stats))
-        # Nothing new. The previous trajectory was checked against the frame it was chosen from and the
-        # world is taken as static, so it is followed while it lasts; when it runs out, brake. Stopped
-        # for a while (an obstacle too close to plan round in view): back off along the flown path.
+        return self._finish(self._nothing_new(state, now_ns, stats))
+
+    def _hover_at_end(self, state: PlanState, now_ns: int, stats: PlanStats) -> PlanResult:
+        """The path is done: go to its last point and stay (a new trajectory only once)."""
+        cfg = self.cfg
+        stats.decision = "done"
+        final = self.path.points[-1]
+        dist = float(np.linalg.norm(final - state.position_m))
+        T = max(cfg.duration_min_s, 2.0 * dist / max(cfg.max_speed_mps, 1e-3))
+        prim = min_jerk(
+            state.position_m, state.velocity_mps, state.acceleration_mps2, final[None], [T], END_REST
+        )
+        traj = None
+        if self.previous is None or self.previous.kind != "hover":
+            traj = trajectory_message(prim, 0, now_ns, state.stamp_ns, self.yaw_rad, "hover")
+            self.previous = traj
+        return PlanResult(traj, stats)
+
+    def _stop_to_turn(self, state: PlanState, now_ns: int, heading: float, stats: PlanStats) -> PlanResult:
+        """The camera looks too far off the path's heading: brake (once) and hold the new yaw."""
+        stats.decision = "turn"
+        if self.previous is not None and self.previous.kind == "brake" and self._remaining_s(now_ns) > 0:
+            return PlanResult(None, stats)
+        self.previous = self._brake(state, now_ns, heading)
+        return PlanResult(self.previous, stats)
+
+    def _nothing_new(self, state: PlanState, now_ns: int, stats: PlanStats) -> PlanResult:
+        """No candidate passed. The previous trajectory was checked against the frame it was chosen from
+        and the world is taken as static, so it is followed while it lasts; when it runs out, brake.
+        Stopped for a while (an obstacle too close to plan round in view): back off along the flown path."""
+        cfg = self.cfg
         self.stuck_frames += 1
         speed = float(np.linalg.norm(state.velocity_mps))
         if self.stuck_frames >= cfg.backoff_after_frames and speed < cfg.backoff_max_speed_mps:
@@ -550,16 +511,16 @@ class Rappids:
                 self.stuck_frames = 0
                 stats.decision = "backoff"
                 self.previous = back
-                return self._finish(PlanResult(back, stats))
+                return PlanResult(back, stats)
         remaining = self._remaining_s(now_ns)
         if self.previous is not None and (
             remaining >= cfg.keep_previous_min_s or (self.previous.kind == "brake" and remaining > 0)
         ):
             stats.decision = "keep" if self.previous.kind != "brake" else "brake"
-            return self._finish(PlanResult(None, stats))
+            return PlanResult(None, stats)
         stats.decision = "brake"
         self.previous = self._brake(state, now_ns, self.yaw_rad)
-        return self._finish(PlanResult(self.previous, stats))
+        return PlanResult(self.previous, stats)
 
     def _memorise(self, depth_m, intrinsics: CameraIntrinsics, world_from_camera: np.ndarray) -> None:
         """Keep this frame's near surface points (world frame) for the near-field checks that follow."""
