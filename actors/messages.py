@@ -214,10 +214,14 @@ class Tracks:
 
 @dataclass(frozen=True, slots=True)
 class FruitCount:
+    """The preview during flight (`final` False: confirmed tracks so far), or the post-flight count."""
+
     stamp_ns: int
     count: int
     per_tree: dict[str, int]
     final: bool = False
+    log: str = ""  # the final count: the flight log it was made from
+    count_json: str = ""  # ... and its count.json
 
 
 # --------------------------------------------------------------------------- operations

@@ -45,6 +45,7 @@ class DaemonGraph:
     log_path: Path | None = None
     autopilot: Any = None  # the TimesyncAutopilotLink
     manager: Any = None  # the FlightManagerActor (None in a calibration run)
+    trees: list | None = None  # the mission's trees (TreeRef), for the post-flight count per tree
 
 
 def _matrix(m) -> np.ndarray:
@@ -145,6 +146,38 @@ def vehicle_settings(cfg: VehicleConfig):
     )
 
 
+def telemetry_actor(cfg: VehicleConfig, g: Graph):
+    """The telemetry actor of the vehicle file, reporting `g`'s health."""
+    from actors.telemetry.actor import Telemetry
+    from actors.telemetry.health import graph_health
+    from actors.telemetry.mqtt import LinkConfig, parse_broker
+
+    t = cfg.telemetry
+    host, port = parse_broker(t.broker)
+    secrets = {}
+    for kind in ("password", "command_token"):
+        try:
+            secrets[kind] = read_secret(cfg, kind)
+        except VehicleConfigError:
+            secrets[kind] = None  # a dry run reports it through readiness()
+    return Telemetry(
+        "telemetry",
+        cfg.vehicle_id,
+        LinkConfig(
+            host=host,
+            port=port,
+            username=t.username,
+            password=secrets["password"] if t.username is not None else None,
+            tls=t.tls,
+            tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
+            tls_insecure=t.tls_insecure,
+        ),
+        command_token=secrets["command_token"] or "",
+        state_hz=t.state_hz,
+        health=lambda: graph_health(g),
+    )
+
+
 def build_daemon_graph(
     cfg: VehicleConfig,
     log_path: Path | None = None,
@@ -158,7 +191,6 @@ def build_daemon_graph(
     """
     from actors.autopilot.protocol import AutopilotConfig
     from actors.autopilot.timesync import TimesyncAutopilotLink
-    from actors.telemetry.actor import connect_telemetry
 
     g = Graph(f"daemon-{cfg.vehicle_id}")
     out = DaemonGraph(g, cfg, log_path=log_path)
@@ -249,6 +281,9 @@ def build_daemon_graph(
         )
         parts = add_vehicle(g, mission, ports, vehicle_settings(cfg), autopilot=autopilot, restart=restart)
         out.manager = parts["manager"]
+        from actors.reconstruction.flight import TreeRef
+
+        out.trees = TreeRef.from_mission(mission)
         est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
         rates["estimator"] = f"{est.mode}: odometry at {est.odometry_rate_hz:g} Hz"
         rates["planner"] = (
@@ -290,37 +325,12 @@ def build_daemon_graph(
         g.connect("rgb.frames", "detector.frames", Policy.DROP_OLDEST, 1)
 
     if cfg.telemetry.enabled:
-        from actors.telemetry.actor import Telemetry
-        from actors.telemetry.health import graph_health
-        from actors.telemetry.mqtt import LinkConfig, parse_broker
+        from actors.telemetry.actor import connect_telemetry
+        from actors.telemetry.mqtt import parse_broker
 
         t = cfg.telemetry
         host, port = parse_broker(t.broker)
-        secrets = {}
-        for kind in ("password", "command_token"):
-            try:
-                secrets[kind] = read_secret(cfg, kind)
-            except VehicleConfigError:
-                secrets[kind] = None  # a dry run reports it through readiness()
-        g.add(
-            Telemetry(
-                "telemetry",
-                cfg.vehicle_id,
-                LinkConfig(
-                    host=host,
-                    port=port,
-                    username=t.username,
-                    password=secrets["password"] if t.username is not None else None,
-                    tls=t.tls,
-                    tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
-                    tls_insecure=t.tls_insecure,
-                ),
-                command_token=secrets["command_token"] or "",
-                state_hz=t.state_hz,
-                health=lambda: graph_health(g),
-            ),
-            restart,
-        )
+        g.add(telemetry_actor(cfg, g), restart)
         rates["telemetry"] = f"MQTT {host}:{port}, state {t.state_hz:g} Hz, health 1 Hz"
         connect_telemetry(
             g,
@@ -473,7 +483,11 @@ async def run_daemon(dg: DaemonGraph, echo: Callable[[str], None] = print) -> di
             loop.remove_signal_handler(sig)
         clock.close()
     manager = dg.manager
+    count = None
+    if outcome.get("stop") == "landed":
+        count = await count_after_landing(dg, echo)
     return {
+        "count": count,
         "stop": outcome.get("stop", "interrupted"),
         "phases": [p for _, p in manager.phases] if manager is not None else [],
         "requests": list(dg.autopilot.command_results) if dg.autopilot is not None else [],
@@ -481,4 +495,67 @@ async def run_daemon(dg: DaemonGraph, echo: Callable[[str], None] = print) -> di
         "log": str(dg.log_path) if dg.log_path else None,
         "actors": {n: h.status for n, h in result.health.items()},
         "failsafe": result.failsafe_reasons,
+    }
+
+
+# --------------------------------------------------------------------------------------- after landing
+
+
+def build_post_flight_graph(dg: DaemonGraph):
+    """The post-flight graph: the reconstruction actor counting from the closed log, telemetry publishing
+    its final count (and its events). Returns the graph and the actor; None when there is nothing to
+    count (no log, no mission trees, or no detector, whose boxes the count uses)."""
+    from canopy.vehicle_graph import add_post_flight_count
+
+    cfg = dg.config
+    if dg.log_path is None or dg.trees is None or not cfg.detector.enabled:
+        return None
+    g = Graph(f"post-flight-{cfg.vehicle_id}")
+    telemetry = cfg.telemetry.enabled
+    if telemetry:
+        g.add(telemetry_actor(cfg, g))
+    recon = add_post_flight_count(
+        g,
+        dg.log_path,
+        dg.trees,
+        count_to="telemetry.count" if telemetry else None,
+        events_to="telemetry.events" if telemetry else None,
+    )
+    return g, recon
+
+
+async def count_after_landing(dg: DaemonGraph, echo: Callable[[str], None] = print) -> dict | None:
+    """Count the flight from its closed log (a child process at nice 19) and publish the final count;
+    returns what the summary reports of it, or None when there is nothing to count."""
+    built = build_post_flight_graph(dg)
+    if built is None:
+        return None
+    g, recon = built
+    echo(f"canopy daemon: landed; counting from {dg.log_path} at low priority")
+    clock = WallClock(workers=1)
+
+    def started(_g: Graph) -> None:
+        async def stop_when_counted() -> None:
+            while not recon.done:
+                await clock.sleep(s_to_ns(0.1))
+            await clock.sleep(s_to_ns(0.3))  # a few telemetry ticks: the final count is queued to send
+            g.request_stop()
+
+        clock.spawn(stop_when_counted(), "daemon:post-flight")
+
+    try:
+        await g.run(clock, seed=0, on_started=started)
+    finally:
+        clock.close()
+    r = recon.result
+    if r is None:
+        echo(f"canopy daemon: {recon.error}")
+        return {"error": recon.error, "log": str(dg.log_path)}
+    echo(f"canopy daemon: counted {r.count} fruit; {r.count_json}")
+    return {
+        "count": r.count,
+        "per_tree": r.per_tree,
+        "frames": r.frames,
+        "log": r.log,
+        "count_json": r.count_json,
     }

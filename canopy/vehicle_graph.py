@@ -8,6 +8,8 @@ link, or PX4 over a serial port); both are arguments here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +26,11 @@ from actors.planner.actor import PlannerActor
 from actors.planner.rappids import PlannerConfig
 from runtime import Graph, RestartPolicy
 from runtime.bytelink import ByteLink
+
+if TYPE_CHECKING:  # the count needs the recon extra (pycolmap); the vehicle graph imports it only to count
+    from actors.reconstruction.actor import ReconstructionActor
+    from actors.reconstruction.count import CountConfig
+    from actors.reconstruction.flight import TreeRef
 
 
 @dataclass(frozen=True)
@@ -118,3 +125,25 @@ def add_vehicle(
         "autopilot": autopilot,
         "manager": manager,
     }
+
+
+def add_post_flight_count(
+    graph: Graph,
+    log_path: str | Path,
+    trees: list[TreeRef],
+    config: CountConfig | None = None,
+    out_dir: str | Path | None = None,
+    count_to: str | None = None,
+    events_to: str | None = None,
+) -> ReconstructionActor:
+    """The post-flight graph's reconstruction actor, counting from the closed log `log_path` (outputs
+    beside it unless `out_dir`); its final count goes to `count_to` and its events to `events_to`
+    ("actor.port", e.g. the telemetry's)."""
+    from actors.reconstruction.actor import ReconstructionActor
+
+    recon = graph.add(ReconstructionActor("reconstruction", log_path, trees, config, out_dir))
+    if count_to:
+        graph.connect("reconstruction.count", count_to, policy="block", capacity=4)
+    if events_to:
+        graph.connect("reconstruction.events", events_to, policy="drop_oldest", capacity=256)
+    return recon

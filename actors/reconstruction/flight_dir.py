@@ -151,26 +151,69 @@ def load_flight_dir(path: str | Path, trees: list[TreeRef] | None = None) -> Fli
         raise FlightFormatError(f"{where}: {exc}") from None
 
 
+def _has_chunk_index(path: Path) -> bool:
+    """Whether the log was closed with its summary (chunk index), so frames can be read back one by one."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # noqa: BLE001 - a log cut short has no footer: read it in one pass instead
+        return False
+    return summary is not None and bool(summary.chunk_indexes)
+
+
+def _log_image(path: Path, topic: str, log_ns: int, stamp_ns: int, camera: str):
+    """A loader that reads one frame's image back from a closed log through its chunk index."""
+
+    def load() -> np.ndarray:
+        from mcap.reader import make_reader
+
+        from actors.recorder.schemas import decode_record
+
+        with open(path, "rb") as fh:
+            for _schema, _channel, rec in make_reader(fh).iter_messages(
+                topics=[topic], start_time=log_ns, end_time=log_ns + 1
+            ):
+                if rec.publish_time != max(0, stamp_ns):
+                    continue
+                msg = decode_record(rec.data, f"{path}: topic {topic} at log time {log_ns}")
+                if isinstance(msg, RgbFrame) and msg.camera == camera and msg.stamp_ns == stamp_ns:
+                    return msg.image
+        raise FlightFormatError(f"{path}: frame {camera}/{stamp_ns} is no longer in the log")
+
+    return load
+
+
 def load_flight_log(path: str | Path, trees: list[TreeRef] | None = None) -> FlightData:
     """An MCAP flight log from the recorder: RgbFrame, Detections and Odometry messages.
 
-    Odometry on the simulator's `/truth` topic is not what the vehicle knew, so it is left out.
+    Odometry on the simulator's `/truth` topic is not what the vehicle knew, so it is left out. From a
+    closed log (footer and chunk index written) each frame's image is read back when it is asked for, so
+    a long flight never holds its images in memory; a log cut short (no index) keeps them.
     """
-    from actors.recorder.reader import read_log
+    from actors.recorder.reader import LogReader
 
+    path = Path(path)
+    reader = LogReader(path)
     cameras: dict[str, CameraInfo] = {}
     frames, odom, dets = [], [], {}
-    for _topic, msg in read_log(path):
+    indexed = _has_chunk_index(path)
+    for item in reader:
+        msg, topic = item.message, item.topic
         if isinstance(msg, RgbFrame):
             if msg.camera not in cameras:
                 cameras[msg.camera] = CameraInfo(msg.camera, msg.intrinsics, np.asarray(msg.body_from_camera))
             image = msg.image
-            frames.append(
-                FrameRef(msg.stamp_ns, msg.camera, lambda image=image: image, f"{msg.camera}/{msg.stamp_ns}")
+            load = (
+                _log_image(path, topic, item.log_ns, msg.stamp_ns, msg.camera)
+                if indexed
+                else (lambda image=image: image)
             )
+            frames.append(FrameRef(msg.stamp_ns, msg.camera, load, f"{msg.camera}/{msg.stamp_ns}"))
         elif isinstance(msg, Detections):
             dets[(msg.camera, msg.stamp_ns)] = msg
-        elif isinstance(msg, Odometry) and _topic != "/truth":
+        elif isinstance(msg, Odometry) and topic != "/truth":
             odom.append(msg)
     return FlightData(cameras, frames, odom, list(trees or []), dets or None)
 
