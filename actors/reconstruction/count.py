@@ -131,22 +131,22 @@ def run_tracker(
     config: CountConfig,
     progress: Progress = _noop,
 ) -> dict[tuple[str, int], Tracks]:
-    """Every frame through the tracker in time order (frames without detections as empty ones), each
-    camera at its own frame rate; per frame, every confirmed track's box in it (`history`)."""
+    """Every frame the detector saw through the tracker in time order, each camera at the rate its frames
+    were detected; per frame, every confirmed track's box in it (`history`). A frame without detections
+    was never looked at (the vehicle's detector drops frames it cannot keep up with): it is no evidence
+    that its fruit were gone, so it is left out rather than tracked as empty."""
+    frames = [f for f in flight.frames if (f.camera, f.stamp_ns) in detections]
     by_cam: dict[str, list[int]] = {}
-    for f in flight.frames:
+    for f in frames:
         by_cam.setdefault(f.camera, []).append(f.stamp_ns)
     rates = {cam: frame_rate_hz(stamps) for cam, stamps in by_cam.items()}
     tracker = MultiCameraTracker(config.tracker, config.class_ids, config.nested_share, rates)
-    n = len(flight.frames)
-    for k, f in enumerate(flight.frames):
-        det = detections.get((f.camera, f.stamp_ns))
-        if det is None:
-            det = Detections(f.stamp_ns, f.camera, np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int32))
-        tracker.update(det)
+    n = len(frames)
+    for k, f in enumerate(frames):
+        tracker.update(detections[(f.camera, f.stamp_ns)])
         progress("tracker", k + 1, n)
     history = tracker.history()
-    return {(f.camera, f.stamp_ns): history[(f.camera, f.stamp_ns)] for f in flight.frames}
+    return {(f.camera, f.stamp_ns): history[(f.camera, f.stamp_ns)] for f in frames}
 
 
 def frame_observations(

@@ -8,9 +8,16 @@ Topics under ``canopy/<vehicle_id>/``:
 | `status`   | ``online`` / ``offline`` (also the last will) | 1   | yes      |
 | `events`   | every `Event` received or raised here         | 1   | no       |
 | `health`   | actor status and channel drops at `health_hz` | 0   | no       |
-| `count`    | live count (QoS 0) and the final one (QoS 1)  | 0/1 | yes      |
+| `count`    | preview in flight (QoS 0), final one (QoS 1)  | 0/1 | yes      |
 | `cmd`      | commands in (see `commands.py`)               | 1   |          |
 | `cmd/ack`  | the verdict on each command                   | 1   | no       |
+
+The `count` payload is one JSON object: ``stamp_ns`` (when it was made), ``count`` (fruit),
+``per_tree`` (tree id as a string -> fruit; every mission tree listed, ``"-1"`` for fruit on no tree)
+and ``final``. ``final: false`` is the preview during flight (fruit tracks confirmed so far, each on the
+trunk nearest the ray through its box), about once a second; ``final: true`` is the post-flight count
+from the flight's own log, with ``log`` (the MCAP file) and ``count_json`` (the count's file, beside it).
+Both are retained, so a ground station that connects later still sees the latest.
 
 The actor never awaits the network: it puts JSON into the bounded `OutgoingBuffer` and the
 `MqttLink` task sends it. Accepted commands go out on `command` at the next tick (at most
@@ -158,6 +165,8 @@ class Telemetry(Actor):
             self._put(f"{self.base}/events", self._event_json(ev), qos=1)
         for c in self.count.drain():
             body = {"stamp_ns": c.stamp_ns, "count": c.count, "per_tree": c.per_tree, "final": c.final}
+            if c.final:
+                body.update(log=c.log, count_json=c.count_json)
             self._put(f"{self.base}/count", body, qos=1 if c.final else 0, retain=True)
         if self._next_state is None or now >= self._next_state:
             self._next_state = now + self.state_period

@@ -1,0 +1,208 @@
+"""The vehicle counts its own flight: a real `canopy daemon` flies against `canopy fc --pty` with a rendered
+orchard video as its RGB camera and the shipped ONNX detector; after landing it counts from its own
+MCAP log (a child process at nice 19), writes count.json beside the log and publishes the final count to
+a real mosquitto broker (QoS 1, retained). The count equals `canopy count` on the same log."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from test_daemon import FORWARD, MODEL, _above, _Lines, _phase
+
+from actors.messages import CameraIntrinsics
+from sim.orchard_gen import build_orchard
+from sim.render import Renderer, look_at
+
+sys.path.insert(0, os.path.dirname(__file__))
+from mosquitto import Broker  # noqa: E402
+
+W, H = 320, 240
+RANGE_M = 2.0  # from the camera to the trunk
+TREE_S = 10.0  # seconds of the video that show the tree
+
+
+def _orchard_video(path: Path, tree_s: float, blank_s: float, rate_hz: float) -> Path:
+    """An MJPG video file: `tree_s` of one small orange tree seen from RANGE_M in front of it, rendered by
+    the simulator (what the forward camera sees while the vehicle waits on the ground), then `blank_s`
+    of plain grey (once it flies: a still picture of the tree would not fit a camera that moves)."""
+    orch = build_orchard(
+        1, 1, species="orange", seed=0, jitter_m=0.0, height_m=2.5, trunk_height_m=0.6,
+        fruit_count=40, leaf_density=0.15, ground_margin_m=3.0,
+    )  # fmt: skip
+    tx, ty = orch.trees[0].trunk_xy
+    renderer = Renderer(orch, threads=1)
+    intr = CameraIntrinsics.from_fov(W, H, 90.0)
+    image = renderer.render_rgb(look_at([tx - RANGE_M, ty, 1.4], [tx, ty, 1.4]), intr).image
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), rate_hz, (W, H))
+    for _ in range(int(tree_s * rate_hz)):
+        vw.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    grey = np.full((H, W, 3), 128, np.uint8)
+    for _ in range(int(blank_s * rate_hz)):
+        vw.write(grey)
+    vw.release()
+    return path
+
+
+def _mission(tmp_path: Path) -> Path:
+    cam = {
+        "name": "front", "hfov_deg": 90, "vfov_deg": 74, "width": W, "height": H, "max_depth_m": 6.0,
+        "body_from_camera": [[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]],
+    }  # fmt: skip
+    mission = {
+        "schema": "canopy.mission/1",
+        "frame": "world",
+        "origin": {"position_m": [0, 0, 0], "yaw_rad": 0.0},
+        "height_m": 3.0,
+        "rig": "front",
+        "cameras": [cam],
+        "waypoints_m": [[0, 0, 3.0], [20, 0, 3.0]],
+        "trees": [
+            {"id": 0, "row": 0, "index": 0, "trunk_m": [RANGE_M + 0.1, 0.0]},
+            {"id": 1, "row": 0, "index": 1, "trunk_m": [RANGE_M + 6.0, 0.0]},
+        ],
+    }
+    p = tmp_path / "mission.json"
+    p.write_text(json.dumps(mission))
+    return p
+
+
+def _config(tmp_path: Path, pty: str, clip: Path, mission: Path, port: int) -> Path:
+    intr = CameraIntrinsics.from_fov(W, H, 90.0)
+    p = tmp_path / "vehicle.toml"
+    p.write_text(
+        f"""vehicle_id = "test-01"
+[autopilot]
+url = "serial:{pty}:921600"
+[cameras.rgb]
+video_file = "{clip}"
+width_px = {W}
+height_px = {H}
+rate_hz = 5.0
+fx_px = {intr.fx}
+fy_px = {intr.fy}
+cx_px = {intr.cx}
+cy_px = {intr.cy}
+distortion = [0.0, 0.0, 0.0, 0.0, 0.0]
+body_from_camera = {FORWARD}
+[cameras.d455]
+enabled = false
+[imu]
+source = "flight_controller"
+fc_rate_hz = 100.0
+timesync_period_s = 0.2
+[estimator]
+mode = "external"
+[detector]
+model_path = "{MODEL}"
+threads = 1
+[recorder]
+log_dir = "{tmp_path / "logs"}"
+min_free_mb = 0.0
+floor_free_mb = 0.0
+[telemetry]
+broker = "127.0.0.1:{port}"
+command_token_env = "CANOPY_TEST_TOKEN"
+[mission]
+file = "{mission}"
+[daemon]
+land_timeout_s = 60.0
+"""
+    )
+    return p
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
+    fc = subprocess.Popen(
+        [sys.executable, "-m", "canopy", "fc", "--pty", "--duration-s", "200", "--odometry-hz", "30"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    daemon = sub = state_sub = None
+    try:
+        with Broker() as broker:
+            line = fc.stdout.readline()
+            assert "MAVLink 2 on pty" in line, line + fc.stderr.read()
+            pty = line.split("pty ", 1)[1].split(" ")[0]
+            mission = _mission(tmp_path)
+            clip = _orchard_video(tmp_path / "orchard.avi", TREE_S, 200.0, 5.0)
+            cfg = _config(tmp_path, pty, clip, mission, broker.port)
+            sub = broker.sub("canopy/test-01/events", 100000, timeout_s=200)
+            events = _Lines(sub)
+            state_sub = broker.sub("canopy/test-01/state", 100000, timeout_s=200)
+            states = _Lines(state_sub)
+            log = tmp_path / "logs" / "flight.mcap"
+            env = {**os.environ, "CANOPY_TEST_TOKEN": "s3cret", "OMP_NUM_THREADS": "1"}
+            daemon = subprocess.Popen(
+                [sys.executable, "-m", "canopy", "daemon", "--config", str(cfg), "--log", str(log)],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+            )
+            states.wait(lambda _line: True, 60, "the first state message")
+            # on the ground, at rest in front of the tree: the frames the count triangulates
+            events.wait(lambda ln: '"kind":"camera_open"' in ln, 30, "the camera open")
+            time.sleep(TREE_S + 1.0)  # the tree's part of the video has played before the vehicle moves
+            body = {"vehicle_id": "test-01", "action": "start", "token": "s3cret", "request_id": "go"}
+            assert broker.pub("canopy/test-01/cmd", json.dumps(body)).returncode == 0
+            events.wait(_phase("takeoff: armed in offboard"), 60, "takeoff")
+            states.wait(_above(0.5), 30, "a climb above 0.5 m")
+            daemon.send_signal(signal.SIGINT)
+            out, err = daemon.communicate(timeout=150)
+            assert daemon.returncode == 0, err
+            # a subscriber that connects after the daemon has gone still gets the final count: retained
+            late = subprocess.run(
+                ["mosquitto_sub", "-h", "127.0.0.1", "-p", str(broker.port), "-t", "canopy/test-01/count",
+                 "-q", "1", "-C", "1", "-W", "5", "-F", "%q %r %p"],
+                capture_output=True, text=True, timeout=15,
+            )  # fmt: skip
+            counted_events = [ln for ln in events.lines if '"source":"reconstruction"' in ln]
+    finally:
+        for proc in (daemon, sub, state_sub):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        fc.terminate()
+        fc.communicate(timeout=30)
+    summary = json.loads(out)
+    assert summary["stop"] == "landed", summary
+    assert "counting from" in err
+    got = summary["count"]
+    assert got is not None and "error" not in got, (got, err[-3000:])
+    count_json = log.with_name("flight.count") / "count.json"
+    assert got["count_json"] == str(count_json) and count_json.is_file()
+    on_board = json.loads(count_json.read_text())
+    assert on_board["count"] == got["count"] > 0, on_board
+    # the published final count: QoS 1, retained, final, with the log and count.json it came from
+    qos, retained, payload = late.stdout.strip().split(" ", 2)
+    assert (qos, retained) == ("1", "1"), late.stdout
+    final = json.loads(payload)
+    assert final["final"] is True and final["count"] == got["count"]
+    assert final["per_tree"] == on_board["per_tree"] and sum(final["per_tree"].values()) == got["count"]
+    assert final["log"] == str(log) and final["count_json"] == str(count_json)
+    assert isinstance(final["stamp_ns"], int)
+    assert counted_events and "counted" in counted_events[-1]
+    # the same count from `canopy count` on the daemon's log
+    r = subprocess.run(
+        [sys.executable, "-m", "canopy", "count", str(log), "--mission", str(mission), "--out",
+         str(tmp_path / "recount")],
+        capture_output=True, text=True, timeout=180, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    again = json.loads((tmp_path / "recount" / "count.json").read_text())
+    assert again["count"] == on_board["count"] and again["per_tree"] == on_board["per_tree"]
+    assert np.allclose(
+        [f["position_m"] for f in again["fruit"]], [f["position_m"] for f in on_board["fruit"]]
+    )
