@@ -16,14 +16,15 @@ import pycolmap
 import pytest
 from test_count_scenes import fly, row_of_five_flight, side_passes, small_orange_tree
 
-from actors.messages import Detections, Event, FruitCount, Odometry, RgbFrame
+from actors.messages import FruitCount, RgbFrame
 from actors.reconstruction.actor import ReconstructionActor
 from actors.reconstruction.count import CountConfig, count_flight
 from actors.reconstruction.flight_dir import save_flight_dir
 from actors.reconstruction.score import score, visible_truth
 from actors.reconstruction.triangulate import TriangulationConfig
+from actors.recorder.mcap_writer import McapLogWriter
 from canopy.cli import main
-from runtime import Actor, Graph, Input, Output, Policy, SimClock
+from runtime import Actor, Graph, Input, Policy, SimClock
 from sim.species import ORANGE
 
 STEP_M = 0.033  # 1 m/s at 30 frames per second
@@ -88,34 +89,6 @@ def test_canopy_count_bad_input(tmp_path, capsys):
     assert "missing 'cameras'" in capsys.readouterr().err
 
 
-class _Replay(Actor):
-    """Plays a simulated flight as the sensors and estimator would, then reports landing."""
-
-    frames = Output(RgbFrame)
-    dets = Output(Detections)
-    odom = Output(Odometry)
-    events = Output(Event)
-
-    def __init__(self, name, sim):
-        super().__init__(name)
-        self.sim = sim
-
-    async def run(self):
-        fl = self.sim.flight
-        cam = fl.cameras["left"]
-        blank = np.zeros((cam.intrinsics.height, cam.intrinsics.width, 3), np.uint8)
-        for f, o in zip(fl.frames, fl.odometry):
-            await self.clock.sleep_until(f.stamp_ns)
-            await self.odom.send(o)
-            await self.frames.send(
-                RgbFrame(f.stamp_ns, f.camera, blank, cam.intrinsics, cam.body_from_camera)
-            )
-            await self.dets.send(fl.detections[(f.camera, f.stamp_ns)])
-        await self.clock.sleep_until(fl.frames[-1].stamp_ns + 1_000_000_000)
-        await self.events.send(Event(self.clock.now_ns(), "autopilot", "landed", "on the ground"))
-        await self.clock.sleep_until(self.clock.now_ns() + 60_000_000_000)
-
-
 class _Sink(Actor):
     inp = Input(FruitCount)
 
@@ -127,24 +100,32 @@ class _Sink(Actor):
         self.got.append(msg)
 
 
-def test_reconstruction_actor_counts_after_landing(small_flight, tmp_path):
+def test_reconstruction_actor_counts_the_flight_from_its_log(small_flight, tmp_path):
+    """The post-flight graph: the actor counts the closed MCAP log (in a child process) and sends the
+    final count with the log's and count.json's paths; its outputs go beside the log."""
+    fl = small_flight.flight
+    cam = fl.cameras["left"]
+    blank = np.zeros((cam.intrinsics.height, cam.intrinsics.width, 3), np.uint8)
+    log = tmp_path / "flight.mcap"
+    writer = McapLogWriter(log)
+    for f, o in zip(fl.frames, fl.odometry):
+        writer.write("/odometry", o, f.stamp_ns)
+        writer.write(
+            "/rgb", RgbFrame(f.stamp_ns, f.camera, blank, cam.intrinsics, cam.body_from_camera), f.stamp_ns
+        )
+        writer.write("/detections", fl.detections[(f.camera, f.stamp_ns)], f.stamp_ns)
+    writer.close()
     g = Graph("post")
-    g.add(_Replay("replay", small_flight))
-    g.add(ReconstructionActor("recon", small_flight.flight.trees, out_dir=tmp_path / "out"))
+    recon = g.add(ReconstructionActor("recon", log, fl.trees, CountConfig(fruit_colour=False)))
     sink = g.add(_Sink("sink"))
-    for src, dst in (
-        ("frames", "frames"),
-        ("dets", "detections"),
-        ("odom", "odometry"),
-        ("events", "events"),
-    ):
-        g.connect(f"replay.{src}", f"recon.{dst}", Policy.BLOCK, capacity=16)
     g.connect("recon.count", "sink.inp", Policy.BLOCK)
     asyncio.run(g.run(SimClock(), duration_s=30.0))
+    assert recon.done and not recon.error
     assert len(sink.got) == 1
     c = sink.got[0]
     assert c.final and c.count == 12 and c.per_tree == {"0": 12}
-    assert json.loads((tmp_path / "out" / "count.json").read_text())["count"] == 12
+    assert c.log == str(log) and c.count_json == str(tmp_path / "flight.count" / "count.json")
+    assert json.loads((tmp_path / "flight.count" / "count.json").read_text())["count"] == 12
 
 
 ROW_SEEDS = [0, 1, 2] if os.environ.get("CANOPY_FULL_ACCEPTANCE") else [0]
