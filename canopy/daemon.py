@@ -341,6 +341,13 @@ def build_daemon_graph(
         )
         if out.manager is not None:  # validated commands close a loop (the manager's events): feedback
             g.connect("telemetry.command", "manager.command", Policy.BLOCK, 8, feedback=True)
+        if out.trees is not None and cfg.detector.enabled and rgb.enabled:
+            from canopy.vehicle_graph import add_count_preview
+
+            add_count_preview(
+                g, out.trees, "detector.detections", "rgb.frames", "estimator.odometry", "telemetry.count"
+            )
+            rates["preview"] = "per detection; fruit tracks so far per tree to telemetry, at most 1 Hz"
 
     if cfg.recorder.enabled:
         from actors.messages import Attitude, Detections, ImuSample, Odometry, RgbFrame, Trajectory
@@ -532,21 +539,9 @@ async def count_after_landing(dg: DaemonGraph, echo: Callable[[str], None] = pri
         return None
     g, recon = built
     echo(f"canopy daemon: landed; counting from {dg.log_path} at low priority")
-    clock = WallClock(workers=1)
+    from canopy.vehicle_graph import run_post_flight
 
-    def started(_g: Graph) -> None:
-        async def stop_when_counted() -> None:
-            while not recon.done:
-                await clock.sleep(s_to_ns(0.1))
-            await clock.sleep(s_to_ns(0.3))  # a few telemetry ticks: the final count is queued to send
-            g.request_stop()
-
-        clock.spawn(stop_when_counted(), "daemon:post-flight")
-
-    try:
-        await g.run(clock, seed=0, on_started=started)
-    finally:
-        clock.close()
+    await run_post_flight(g, recon)
     r = recon.result
     if r is None:
         echo(f"canopy daemon: {recon.error}")

@@ -346,3 +346,25 @@ def write_outputs(out: Path, summary: dict, parts: dict) -> None:
     fig.tight_layout()
     fig.savefig(out / "paths.png", dpi=110)
     plt.close(fig)
+
+
+def count_recorded_flight(log: str | Path, mission: Mission, echo=print) -> dict:
+    """The vehicle's post-flight count of a recorded flight: the post-flight graph's reconstruction actor
+    on the closed log (a child process at nice 19), outputs beside it (`LOG.count/`)."""
+    from actors.reconstruction.flight import TreeRef
+    from canopy.vehicle_graph import add_post_flight_count, run_post_flight
+
+    g = Graph("post-flight")
+    recon = add_post_flight_count(g, log, TreeRef.from_mission(mission))
+    echo(f"counting from {log} at low priority")
+    asyncio.run(run_post_flight(g, recon, linger_s=0.0))
+    r = recon.result
+    if r is None:
+        return {"error": recon.error, "log": str(log)}
+    return {
+        "count": r.count,
+        "per_tree": r.per_tree,
+        "frames": r.frames,
+        "log": r.log,
+        "count_json": r.count_json,
+    }

@@ -24,7 +24,7 @@ from actors.flight.manager import ManagerConfig
 from actors.mission import Mission
 from actors.planner.actor import PlannerActor
 from actors.planner.rappids import PlannerConfig
-from runtime import Graph, RestartPolicy
+from runtime import Graph, RestartPolicy, WallClock, s_to_ns
 from runtime.bytelink import ByteLink
 
 if TYPE_CHECKING:  # the count needs the recon extra (pycolmap); the vehicle graph imports it only to count
@@ -147,3 +147,57 @@ def add_post_flight_count(
     if events_to:
         graph.connect("reconstruction.events", events_to, policy="drop_oldest", capacity=256)
     return recon
+
+
+def add_count_preview(
+    graph: Graph,
+    trees: list[TreeRef],
+    detections: str,
+    frames: str,
+    odometry: str,
+    count_to: str | None = None,
+    period_s: float = 1.0,
+):
+    """The in-flight count preview on the detector's stream ("actor.port" of detections, camera frames
+    for their calibration, and the pose estimate), tracking as the post-flight count does; its
+    `final: false` counts go to `count_to` (the telemetry's count input)."""
+    from actors.reconstruction.count import CountConfig
+    from actors.tracker.preview_actor import CountPreviewActor
+
+    cc = CountConfig()
+    preview = graph.add(
+        CountPreviewActor(
+            "preview",
+            [(t.tree_id, t.trunk_xy_m) for t in trees],
+            cc.tracker,
+            cc.class_ids,
+            cc.nested_share,
+            period_s,
+        )
+    )
+    graph.connect(detections, "preview.detections", policy="drop_oldest", capacity=32)
+    graph.connect(frames, "preview.frames", policy="latest")
+    graph.connect(odometry, "preview.odometry", policy="latest")
+    if count_to:
+        graph.connect("preview.count", count_to, policy="drop_oldest", capacity=16)
+    return preview
+
+
+async def run_post_flight(graph: Graph, recon: ReconstructionActor, linger_s: float = 0.3) -> None:
+    """Run the post-flight graph on the wall clock until the count is made, then `linger_s` more (a few
+    telemetry ticks, so that the final count is queued to send before telemetry stops)."""
+    clock = WallClock(workers=1)
+
+    def started(_g: Graph) -> None:
+        async def stop_when_counted() -> None:
+            while not recon.done:
+                await clock.sleep(s_to_ns(0.1))
+            await clock.sleep(s_to_ns(linger_s))
+            graph.request_stop()
+
+        clock.spawn(stop_when_counted(), "post-flight")
+
+    try:
+        await graph.run(clock, seed=0, on_started=started)
+    finally:
+        clock.close()

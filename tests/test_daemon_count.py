@@ -129,7 +129,7 @@ def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    daemon = sub = state_sub = None
+    daemon = sub = state_sub = count_sub = None
     try:
         with Broker() as broker:
             line = fc.stdout.readline()
@@ -142,6 +142,8 @@ def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
             events = _Lines(sub)
             state_sub = broker.sub("canopy/test-01/state", 100000, timeout_s=200)
             states = _Lines(state_sub)
+            count_sub = broker.sub("canopy/test-01/count", 100000, timeout_s=200)
+            counts = _Lines(count_sub)
             log = tmp_path / "logs" / "flight.mcap"
             env = {**os.environ, "CANOPY_TEST_TOKEN": "s3cret", "OMP_NUM_THREADS": "1"}
             daemon = subprocess.Popen(
@@ -155,6 +157,10 @@ def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
             # on the ground, at rest in front of the tree: the frames the count triangulates
             events.wait(lambda ln: '"kind":"camera_open"' in ln, 30, "the camera open")
             time.sleep(TREE_S + 1.0)  # the tree's part of the video has played before the vehicle moves
+            # the preview during the flight: tracks confirmed so far, per tree, not final
+            preview = json.loads(
+                counts.wait(lambda ln: '"final":false' in ln, 10, "a preview").split(" ", 1)[1]
+            )
             body = {"vehicle_id": "test-01", "action": "start", "token": "s3cret", "request_id": "go"}
             assert broker.pub("canopy/test-01/cmd", json.dumps(body)).returncode == 0
             events.wait(_phase("takeoff: armed in offboard"), 60, "takeoff")
@@ -170,7 +176,7 @@ def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
             )  # fmt: skip
             counted_events = [ln for ln in events.lines if '"source":"reconstruction"' in ln]
     finally:
-        for proc in (daemon, sub, state_sub):
+        for proc in (daemon, sub, state_sub, count_sub):
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.communicate()
@@ -193,6 +199,8 @@ def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
     assert final["per_tree"] == on_board["per_tree"] and sum(final["per_tree"].values()) == got["count"]
     assert final["log"] == str(log) and final["count_json"] == str(count_json)
     assert isinstance(final["stamp_ns"], int)
+    assert preview["count"] > 0 and preview["per_tree"]["0"] > 0 and set(preview["per_tree"]) >= {"0", "1"}
+    assert "log" not in preview
     assert counted_events and "counted" in counted_events[-1]
     # the same count from `canopy count` on the daemon's log
     r = subprocess.run(

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-from actors.reconstruction.count import CountConfig, CountError, count_flight
+from actors.reconstruction.count import CountConfig, count_flight
 from actors.reconstruction.flight import TreeRef
 
 
@@ -36,15 +36,22 @@ def count_log(
     out_dir: str | Path,
     config: CountConfig | None = None,
 ) -> LogCount:
-    """Count the flight recorded in `log` with its recorded detections; write the outputs to `out_dir`."""
+    """Count the flight recorded in `log` (its recorded detections, else the shipped detector run on its
+    frames); write the outputs to `out_dir`."""
     from actors.reconstruction.flight_dir import load_flight_log
     from actors.reconstruction.outputs import write_outputs
 
+    cfg = config or CountConfig()
     flight = load_flight_log(log, trees)
-    if flight.detections is None:
-        raise CountError(f"{log}: the log holds no detections (was the detector running?)")
+    detect = None
+    if flight.detections is None:  # a flight that recorded no boxes: the shipped detector, as `canopy count`
+        from actors.detector.factory import FLIGHT_UPSCALE, flight_detector
+
+        sizes = [max(c.intrinsics.width, c.intrinsics.height) for c in flight.cameras.values()]
+        side = max(sizes, default=640)
+        detect = flight_detector(None, cfg.tracker.low_thresh, side, FLIGHT_UPSCALE).detect
     out = Path(out_dir)
-    result = count_flight(flight, config, None, workdir=out / "colmap")
+    result = count_flight(flight, cfg, detect, workdir=out / "colmap")
     paths = write_outputs(result, out, flight, {"flight": str(log)})
     return LogCount(result.count, dict(result.per_tree), result.frames, str(log), str(paths["count"]))
 

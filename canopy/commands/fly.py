@@ -32,12 +32,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator", default="vio", choices=["vio", "truth"], help="state estimate source")
     p.add_argument("--rgb", action="store_true", help="render the RGB camera too (needed for counting)")
     p.add_argument("--record", action="store_true", help="record the flight to DIR/flight.mcap")
+    p.add_argument(
+        "--count",
+        action="store_true",
+        help="after landing, count the fruit from the recorded log as the vehicle does (implies --record; "
+        "writes DIR/flight.count/)",
+    )
     p.add_argument("--realtime", action="store_true", help="wall clock instead of the simulated clock")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    from canopy.flight import FlightOptions, run_flight, write_outputs
+    from canopy.flight import FlightOptions, count_recorded_flight, run_flight, write_outputs
 
     if args.rows < 2 and args.mission is None:
         raise UsageError("--rows must be at least 2: the default mission flies down the gap between rows")
@@ -56,14 +62,16 @@ def main(args: argparse.Namespace) -> int:
         mission=str(args.mission) if args.mission else None,
         obstacles=args.obstacles,
         estimator=args.estimator,
-        rgb=args.rgb or args.record,
-        record=str(args.out / "flight.mcap") if args.record else None,
+        rgb=args.rgb or args.record or args.count,
+        record=str(args.out / "flight.mcap") if args.record or args.count else None,
         realtime=args.realtime,
     )
     try:
         summary, parts = run_flight(opts)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if args.count and not summary["collided"]:
+        summary["count"] = count_recorded_flight(opts.record, parts["scene"].mission)
     write_outputs(args.out, summary, parts)
     keys = (
         "collided",
@@ -75,9 +83,11 @@ def main(args: argparse.Namespace) -> int:
         "min_clearance_m",
         "trace_digest",
     )
-    print(json.dumps({k: summary[k] for k in keys}, indent=2))
+    print(json.dumps({k: summary[k] for k in keys + (("count",) if "count" in summary else ())}, indent=2))
     if summary["collided"]:
         raise JobFailed(f"collision: {summary['world'].get('hit')}")
+    if "error" in summary.get("count", {}):
+        raise JobFailed(summary["count"]["error"])
     if not summary["mission_complete"]:
         raise JobFailed(
             f"the mission was not completed (phases {summary['phases']}, see {args.out}/paths.png)"
