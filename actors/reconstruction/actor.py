@@ -45,7 +45,8 @@ class ReconstructionActor(Actor):
             self.result = await self.clock.run_blocking(
                 count_log_niced, self.log_path, self.trees, self.out_dir, self.config, self.niceness
             )
-        except (CountError, RuntimeError, ValueError, OSError) as exc:  # RuntimeError: the child died
+        # RuntimeError: the child died; ImportError: no pycolmap on this machine
+        except (CountError, RuntimeError, ValueError, OSError, ImportError) as exc:
             self.error = f"count of {self.log_path} failed: {exc}"
             await self.events.send(Event(self.clock.now_ns(), self.name, "count_failed", self.error, "error"))
         else:

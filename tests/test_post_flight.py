@@ -1,0 +1,74 @@
+"""A flight log read for counting: from a closed log each frame's image is read back when asked for (a
+long flight never holds its images in memory); a log cut short (no chunk index) keeps them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from actors.messages import CameraIntrinsics, Detections, Odometry, RgbFrame
+from actors.reconstruction.flight_dir import load_flight_log
+from actors.reconstruction.post_flight import count_dir_for
+from actors.recorder.mcap_writer import McapLogWriter
+from actors.recorder.schemas import ImageOptions
+
+INTR = CameraIntrinsics.from_fov(64, 48, 90.0)
+
+
+def _write(path, n=12, close=True):
+    rng = np.random.default_rng(0)
+    images = []
+    writer = McapLogWriter(path, chunk_s=0.25, images=ImageOptions("png"))
+    for k in range(n):
+        stamp = (k + 1) * 100_000_000
+        img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+        images.append(img)
+        for cam in ("left", "right"):  # two cameras with the same stamps: matched by camera too
+            writer.write("/rgb", RgbFrame(stamp, cam, img if cam == "left" else 255 - img, INTR), stamp)
+        writer.write(
+            "/odometry",
+            Odometry(stamp, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)),
+            stamp,
+        )
+        det = Detections(
+            stamp, "left", np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32)
+        )
+        writer.write("/detections", det, stamp)
+    if close:
+        writer.close()
+    else:
+        writer.commit()  # on disk, but no footer or index: as a power cut leaves it
+    return images
+
+
+def _holds_array(load) -> bool:
+    """Whether a frame's loader keeps pixels (in its closure or its default arguments)."""
+    held = [c.cell_contents for c in (load.__closure__ or ())] + list(load.__defaults__ or ())
+    return any(isinstance(v, np.ndarray) for v in held)
+
+
+def test_frames_of_a_closed_log_are_read_back_one_at_a_time(tmp_path):
+    log = tmp_path / "flight.mcap"
+    images = _write(log)
+    flight = load_flight_log(log)
+    assert len(flight.frames) == 24 and len(flight.detections) == 12 and len(flight.odometry) == 12
+    assert not any(_holds_array(f.load) for f in flight.frames)
+    for f in flight.frames:
+        k = f.stamp_ns // 100_000_000 - 1
+        want = images[k] if f.camera == "left" else 255 - images[k]
+        assert np.array_equal(f.image(), want)
+
+
+def test_a_log_cut_short_keeps_its_images(tmp_path):
+    log = tmp_path / "cut.mcap"
+    images = _write(log, close=False)
+    flight = load_flight_log(log)
+    left = [f for f in flight.frames if f.camera == "left"]
+    assert left and all(_holds_array(f.load) for f in left)
+    assert np.array_equal(left[0].image(), images[0])
+
+
+def test_the_count_goes_beside_the_log(tmp_path):
+    assert (
+        count_dir_for(tmp_path / "logs" / "rb5-01-20260101.mcap")
+        == tmp_path / "logs" / "rb5-01-20260101.count"
+    )
