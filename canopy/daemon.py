@@ -534,7 +534,11 @@ def build_post_flight_graph(dg: DaemonGraph):
 async def count_after_landing(dg: DaemonGraph, echo: Callable[[str], None] = print) -> dict | None:
     """Count the flight from its closed log (a child process at nice 19) and publish the final count;
     returns what the summary reports of it, or None when there is nothing to count."""
-    built = build_post_flight_graph(dg)
+    try:
+        built = build_post_flight_graph(dg)
+    except ImportError as exc:  # the count needs the recon extra, which this machine lacks
+        echo(f"canopy daemon: cannot count on this machine: {exc}")
+        return {"error": f"cannot count on this machine: {exc}", "log": str(dg.log_path)}
     if built is None:
         return None
     g, recon = built

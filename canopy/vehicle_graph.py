@@ -161,19 +161,12 @@ def add_count_preview(
     """The in-flight count preview on the detector's stream ("actor.port" of detections, camera frames
     for their calibration, and the pose estimate), tracking as the post-flight count does; its
     `final: false` counts go to `count_to` (the telemetry's count input)."""
-    from actors.reconstruction.count import CountConfig
+    from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING
     from actors.tracker.preview_actor import CountPreviewActor
 
-    cc = CountConfig()
+    trunks = [(t.tree_id, t.trunk_xy_m) for t in trees]
     preview = graph.add(
-        CountPreviewActor(
-            "preview",
-            [(t.tree_id, t.trunk_xy_m) for t in trees],
-            cc.tracker,
-            cc.class_ids,
-            cc.nested_share,
-            period_s,
-        )
+        CountPreviewActor("preview", trunks, FRUIT_TRACKING, None, FRUIT_NESTED_SHARE, period_s)
     )
     graph.connect(detections, "preview.detections", policy="drop_oldest", capacity=32)
     graph.connect(frames, "preview.frames", policy="latest")

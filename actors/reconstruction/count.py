@@ -27,7 +27,7 @@ from actors.reconstruction.triangulate import (
     triangulate_known_poses,
 )
 from actors.tracker.bytetrack import ByteTrackConfig
-from actors.tracker.multi_camera import MultiCameraTracker, frame_rate_hz
+from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING, MultiCameraTracker, frame_rate_hz
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -43,16 +43,8 @@ class CountConfig:
     # centres on its visible part stray from its centre), two fruit at least two radii (touching)
     eps_radii: float = 1.5
     class_ids: tuple[int, ...] | None = None  # detector classes that are fruit (None: all)
-    # Fruit boxes are a few pixels and move about their own size between frames, so boxes are matched
-    # with buffered IoU. The detector scores correct boxes on such small fruit well below the 0.5 that
-    # ByteTrack's split was tuned to on pedestrians, so the split sits lower, and the matching cost is
-    # IoU alone: weighting it by scores that low would leave most true matches above the gate.
-    tracker: ByteTrackConfig = field(
-        default_factory=lambda: ByteTrackConfig(
-            match_buffer=0.3, track_thresh=0.3, new_track_margin=0.05, fuse_score=False
-        )
-    )
-    nested_share: float | None = 0.6  # boxes this much inside a better one are the same fruit (None: off)
+    tracker: ByteTrackConfig = FRUIT_TRACKING  # see multi_camera.py
+    nested_share: float | None = FRUIT_NESTED_SHARE  # None: nested boxes are not merged
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     # A fruit counts once views show enough of it: `min_seen_views` views whose box is at least
     # `min_seen_share` of the whole fruit's box there (larger off the optical axis, as the fruit's image

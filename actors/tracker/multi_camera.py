@@ -14,6 +14,14 @@ import numpy as np
 from actors.messages import Detections, Tracks
 from actors.tracker.bytetrack import ByteTrackConfig, ByteTracker, nested_duplicates
 
+# How fruit are tracked, in flight (the preview) and after it (the count). Fruit boxes are a few pixels
+# and move about their own size between frames, so boxes are matched with buffered IoU. The detector
+# scores correct boxes on such small fruit well below the 0.5 that ByteTrack's split was tuned to on
+# pedestrians, so the split sits lower, and the matching cost is IoU alone: weighting it by scores that
+# low would leave most true matches above the gate.
+FRUIT_TRACKING = ByteTrackConfig(match_buffer=0.3, track_thresh=0.3, new_track_margin=0.05, fuse_score=False)
+FRUIT_NESTED_SHARE = 0.6  # boxes this much inside a better one are the same fruit
+
 
 def frame_rate_hz(stamps_ns: Sequence[int], default: float = 30.0) -> float:
     """A camera's frame rate from its frame stamps (median interval); `default` with too few frames."""
