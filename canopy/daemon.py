@@ -36,12 +36,21 @@ from actors.detector.actor import DetectorActor
 from actors.messages import CameraIntrinsics
 from actors.mission import Mission, MissionError
 from actors.realsense.actor import D455Actor
+from actors.reconstruction.flight_data import TreeRef
 from actors.recorder.schemas import ImageOptions
 from actors.telemetry.actor import Telemetry, connect_telemetry
 from actors.telemetry.health import graph_health
 from actors.telemetry.mqtt import LinkConfig, parse_broker
 from canopy.vehicle_config import VehicleConfig, VehicleConfigError, read_secret
-from canopy.vehicle_graph import SensorPorts, VehicleSettings, add_recorder, add_vehicle
+from canopy.vehicle_graph import (
+    SensorPorts,
+    VehicleSettings,
+    add_count_preview,
+    add_post_flight_count,
+    add_recorder,
+    add_vehicle,
+    run_post_flight,
+)
 from runtime import Graph, Policy, RestartPolicy, WallClock, s_to_ns
 
 CLEAN_STOPS = ("landed", "disarmed", "no_link", "not_flying")  # outcomes of a stop that exit 0
@@ -58,6 +67,7 @@ class DaemonGraph:
     log_path: Path | None = None
     autopilot: Any = None  # the TimesyncAutopilotLink
     manager: Any = None  # the FlightManagerActor (None in a calibration run)
+    trees: list | None = None  # the mission's trees (TreeRef), for the post-flight count per tree
 
 
 def _pose_or_identity(m) -> np.ndarray:
@@ -132,6 +142,34 @@ def vehicle_settings(cfg: VehicleConfig) -> VehicleSettings:
         planner=cfg.planner,
         controller=cfg.controller,
         autopilot=AutopilotConfig(),  # unused: the daemon passes its own TIMESYNC link
+    )
+
+
+def telemetry_actor(cfg: VehicleConfig, g: Graph) -> Telemetry:
+    """The telemetry actor of the vehicle file, reporting `g`'s health."""
+    t = cfg.telemetry
+    host, port = parse_broker(t.broker)
+    secrets = {}
+    for kind in ("password", "command_token"):
+        try:
+            secrets[kind] = read_secret(cfg, kind)
+        except VehicleConfigError:
+            secrets[kind] = None  # a dry run reports it through readiness()
+    return Telemetry(
+        "telemetry",
+        cfg.vehicle_id,
+        LinkConfig(
+            host=host,
+            port=port,
+            username=t.username,
+            password=secrets["password"] if t.username is not None else None,
+            tls=t.tls,
+            tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
+            tls_insecure=t.tls_insecure,
+        ),
+        command_token=secrets["command_token"] or "",
+        state_hz=t.state_hz,
+        health=lambda: graph_health(g),
     )
 
 
@@ -262,6 +300,7 @@ def add_vehicle_part(out: DaemonGraph, mission: Mission, ports: SensorPorts, res
         out.graph, mission, ports, vehicle_settings(cfg), autopilot=out.autopilot, restart=restart
     )
     out.manager = parts["manager"]
+    out.trees = TreeRef.from_mission(mission)
     est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
     out.rates["estimator"] = f"{est.mode}: odometry at {est.odometry_rate_hz:g} Hz"
     out.rates["planner"] = (
@@ -280,30 +319,7 @@ def add_telemetry(out: DaemonGraph, events: list[str], restart: RestartPolicy) -
     """MQTT to the ground station: state, events and health out; validated commands to the manager."""
     g, cfg, t = out.graph, out.config, out.config.telemetry
     host, port = parse_broker(t.broker)
-    secrets = {}
-    for kind in ("password", "command_token"):
-        try:
-            secrets[kind] = read_secret(cfg, kind)
-        except VehicleConfigError:
-            secrets[kind] = None  # a dry run reports it through readiness()
-    link = LinkConfig(
-        host=host,
-        port=port,
-        username=t.username,
-        password=secrets["password"] if t.username is not None else None,
-        tls=t.tls,
-        tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
-        tls_insecure=t.tls_insecure,
-    )
-    telemetry = Telemetry(
-        "telemetry",
-        cfg.vehicle_id,
-        link,
-        command_token=secrets["command_token"] or "",
-        state_hz=t.state_hz,
-        health=lambda: graph_health(g),
-    )
-    g.add(telemetry, restart)
+    g.add(telemetry_actor(cfg, g), restart)
     out.rates["telemetry"] = f"MQTT {host}:{port}, state {t.state_hz:g} Hz, health 1 Hz"
     flying = out.manager is not None
     connect_telemetry(
@@ -315,6 +331,11 @@ def add_telemetry(out: DaemonGraph, events: list[str], restart: RestartPolicy) -
     )
     if flying:  # validated commands close a loop (the manager's events): feedback
         g.connect("telemetry.command", "manager.command", Policy.BLOCK, 8, feedback=True)
+    if out.trees is not None and cfg.detector.enabled and cfg.cameras.rgb.enabled:
+        add_count_preview(
+            g, out.trees, "detector.detections", "rgb.frames", "estimator.odometry", "telemetry.count"
+        )
+        out.rates["preview"] = "per detection; fruit tracks so far per tree to telemetry, at most 1 Hz"
 
 
 def add_flight_log(out: DaemonGraph, imu: str | None, events: list[str]) -> None:
@@ -445,7 +466,11 @@ async def run_daemon(dg: DaemonGraph, echo: Callable[[str], None] = print) -> di
             loop.remove_signal_handler(sig)
         clock.close()
     manager = dg.manager
+    count = None
+    if outcome.get("stop") == "landed":
+        count = await count_after_landing(dg, echo)
     return {
+        "count": count,
         "stop": outcome.get("stop", "interrupted"),
         "phases": [p for _, p in manager.phases] if manager is not None else [],
         "requests": list(dg.autopilot.command_results) if dg.autopilot is not None else [],
@@ -453,4 +478,55 @@ async def run_daemon(dg: DaemonGraph, echo: Callable[[str], None] = print) -> di
         "log": str(dg.log_path) if dg.log_path else None,
         "actors": {n: h.status for n, h in result.health.items()},
         "failsafe": result.failsafe_reasons,
+    }
+
+
+# --------------------------------------------------------------------------------------- after landing
+
+
+def build_post_flight_graph(dg: DaemonGraph):
+    """The post-flight graph: the reconstruction actor counting from the closed log, telemetry publishing
+    its final count (and its events). Returns the graph and the actor; None when there is nothing to
+    count (no log, no mission trees, or no detector, whose boxes the count uses)."""
+    cfg = dg.config
+    if dg.log_path is None or dg.trees is None or not cfg.detector.enabled:
+        return None
+    g = Graph(f"post-flight-{cfg.vehicle_id}")
+    telemetry = cfg.telemetry.enabled
+    if telemetry:
+        g.add(telemetry_actor(cfg, g))
+    recon = add_post_flight_count(
+        g,
+        dg.log_path,
+        dg.trees,
+        count_to="telemetry.count" if telemetry else None,
+        events_to="telemetry.events" if telemetry else None,
+    )
+    return g, recon
+
+
+async def count_after_landing(dg: DaemonGraph, echo: Callable[[str], None] = print) -> dict | None:
+    """Count the flight from its closed log (a child process at nice 19) and publish the final count;
+    returns what the summary reports of it, or None when there is nothing to count."""
+    try:
+        built = build_post_flight_graph(dg)
+    except ImportError as exc:  # the count needs the recon extra, which this machine lacks
+        echo(f"canopy daemon: cannot count on this machine: {exc}")
+        return {"error": f"cannot count on this machine: {exc}", "log": str(dg.log_path)}
+    if built is None:
+        return None
+    g, recon = built
+    echo(f"canopy daemon: landed; counting from {dg.log_path} at low priority")
+    await run_post_flight(g, recon)
+    r = recon.result
+    if r is None:
+        echo(f"canopy daemon: {recon.error}")
+        return {"error": recon.error, "log": str(dg.log_path)}
+    echo(f"canopy daemon: counted {r.count} fruit; {r.count_json}")
+    return {
+        "count": r.count,
+        "per_tree": r.per_tree,
+        "frames": r.frames,
+        "log": r.log,
+        "count_json": r.count_json,
     }

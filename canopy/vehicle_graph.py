@@ -11,7 +11,8 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,8 +28,13 @@ from actors.mission import Mission
 from actors.planner.actor import PlannerActor
 from actors.planner.rappids import PlannerConfig
 from actors.recorder.actor import Recorder, connect_recorder
-from runtime import Graph, GraphError, RestartPolicy
+from runtime import Graph, GraphError, RestartPolicy, WallClock, s_to_ns
 from runtime.bytelink import ByteLink
+
+if TYPE_CHECKING:  # the count needs the recon extra (pycolmap); the vehicle graph imports it only to count
+    from actors.reconstruction.actor import ReconstructionActor
+    from actors.reconstruction.count import CountConfig
+    from actors.reconstruction.flight_data import TreeRef
 
 
 @dataclass(frozen=True)
@@ -154,3 +160,72 @@ def _output_type(graph: Graph, ref: str) -> type:
     if out is None:
         raise GraphError(f"graph {graph.name}: no output {ref!r} to record")
     return out.msg_type
+
+
+def add_post_flight_count(
+    graph: Graph,
+    log_path: str | Path,
+    trees: list[TreeRef],
+    config: CountConfig | None = None,
+    out_dir: str | Path | None = None,
+    count_to: str | None = None,
+    events_to: str | None = None,
+) -> ReconstructionActor:
+    """The post-flight graph's reconstruction actor, counting from the closed log `log_path` (outputs
+    beside it unless `out_dir`); its final count goes to `count_to` and its events to `events_to`
+    ("actor.port", e.g. the telemetry's)."""
+    from actors.reconstruction.actor import ReconstructionActor
+
+    recon = graph.add(ReconstructionActor("reconstruction", log_path, trees, config, out_dir))
+    if count_to:
+        graph.connect("reconstruction.count", count_to, policy="block", capacity=4)
+    if events_to:
+        graph.connect("reconstruction.events", events_to, policy="drop_oldest", capacity=256)
+    return recon
+
+
+def add_count_preview(
+    graph: Graph,
+    trees: list[TreeRef],
+    detections: str,
+    frames: str,
+    odometry: str,
+    count_to: str | None = None,
+    period_s: float = 1.0,
+):
+    """The in-flight count preview on the detector's stream ("actor.port" of detections, camera frames
+    for their calibration, and the pose estimate), tracking as the post-flight count does; its
+    `final: false` counts go to `count_to` (the telemetry's count input)."""
+    from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING
+    from actors.tracker.preview_actor import CountPreviewActor
+
+    trunks = [(t.tree_id, t.trunk_xy_m) for t in trees]
+    preview = graph.add(
+        CountPreviewActor("preview", trunks, FRUIT_TRACKING, None, FRUIT_NESTED_SHARE, period_s)
+    )
+    graph.connect(detections, "preview.detections", policy="drop_oldest", capacity=32)
+    graph.connect(frames, "preview.frames", policy="latest")
+    graph.connect(odometry, "preview.odometry", policy="latest")
+    if count_to:
+        graph.connect("preview.count", count_to, policy="drop_oldest", capacity=16)
+    return preview
+
+
+async def run_post_flight(graph: Graph, recon: ReconstructionActor, linger_s: float = 0.3) -> None:
+    """Run the post-flight graph on the wall clock until the count is made, then `linger_s` more (a few
+    telemetry ticks, so that the final count is queued to send before telemetry stops)."""
+    clock = WallClock(workers=1)
+
+    def started(_g: Graph) -> None:
+        async def stop_when_counted() -> None:
+            while not recon.done:
+                await clock.sleep(s_to_ns(0.1))
+            await clock.sleep(s_to_ns(linger_s))
+            graph.request_stop()
+
+        clock.spawn(stop_when_counted(), "post-flight")
+
+    try:
+        await graph.run(clock, seed=0, on_started=started)
+    finally:
+        clock.close()
