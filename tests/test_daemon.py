@@ -88,7 +88,7 @@ def test_dry_run_prints_the_vehicle_graph_with_the_flight_manager(tmp_path):
         "d455         actors.realsense.actor:D455Actor",
         "rgb          actors.camera.actor:CameraActor                  15 Hz, 1280x720, V4L2 device 0",
         "estimator    actors.estimator.actor:Estimator                 vio: odometry at 100 Hz",
-        "manager      actors.flight_manager.actor:FlightManagerActor           20 Hz, 2 waypoints at 2.5 m",
+        "manager      actors.flight_manager.actor:FlightManagerActor   20 Hz, 2 waypoints at 2.5 m",
         "d455.stereo                  -> estimator.stereo               drop_oldest x2",
         "d455.depth                   -> planner.depth                  latest x8",
         "planner.trajectory           -> manager.proposal               drop_oldest x4",
