@@ -3,11 +3,13 @@ against finite differences, perfect features giving the true trajectory, and a r
 
 import numpy as np
 import pytest
+from msckf_reference import feature_jacobian
+from msckf_reference import views as reference_views
 from vio_scenario import BODY_FROM_CAMERA, Motion
 
 from actors.estimator.features import FrameFeatures
 from actors.estimator.imu_state import FilterState
-from actors.estimator.msckf import Observation, StereoRig, _views, feature_jacobian, triangulate
+from actors.estimator.msckf import Observation, StereoRig, triangulate, views
 from actors.estimator.so3 import exp_so3
 from actors.estimator.vio import Vio, VioConfig
 from actors.estimator.zupt import ZuptConfig
@@ -71,7 +73,7 @@ def test_feature_jacobian_matches_finite_differences():
         cw = np.linalg.inv(wc @ BODY_FROM_CAMERA)
         pc = cw[:3, :3] @ point + cw[:3, 3]
         obs.append(Observation(c.stamp_ns, pc[:2] / pc[2] + 0.001, (pc[:2] - [0.095, 0]) / pc[2]))
-    rows = _views(st, obs, rig)
+    rows = reference_views(st, obs, rig)
     r0, hx, hf = feature_jacobian(st, rows, point, rig)
     eps = 1e-6
     for col in range(st.cov.shape[0]):
@@ -81,7 +83,7 @@ def test_feature_jacobian_matches_finite_differences():
         dx[col] = eps
         saved = [(c.rotation.copy(), c.position.copy()) for c in st.clones]
         st.correct(dx)
-        r1, _, _ = feature_jacobian(st, _views(st, obs, rig), point, rig)
+        r1, _, _ = feature_jacobian(st, reference_views(st, obs, rig), point, rig)
         for c, (rot, pos) in zip(st.clones, saved):
             c.rotation, c.position = rot, pos
         # residual = z - h(x): its derivative is -H
@@ -105,7 +107,8 @@ def test_triangulation_recovers_a_point_from_noise_free_views():
         cw = np.linalg.inv(wc @ BODY_FROM_CAMERA)
         pc = cw[:3, :3] @ point + cw[:3, 3]
         obs.append(Observation(c.stamp_ns, pc[:2] / pc[2], None))
-    assert np.allclose(triangulate(_views(st, obs, rig)), point, atol=1e-6)
+    points, ok = triangulate(views(st, [obs], rig))
+    assert ok[0] and np.allclose(points[0], point, atol=1e-6)
 
 
 def synthetic_run(noise_px, duration_s=8.0, seed=0):

@@ -19,6 +19,9 @@ class TrackerConfig:
     quality: float = 0.01
     window_px: int = 21
     pyramid_levels: int = 3
+    # Left to right the search is along a row and short (a 95 mm baseline: about 16 px at 1 m at
+    # 320 px wide), so two levels above the image cover it.
+    stereo_pyramid_levels: int = 2
     fb_max_px: float = 1.0  # forward-backward disagreement that drops a track
     ransac_px: float = 1.5
     stereo_row_px: float = 1.5  # rectified: a right match must sit on the left point's row
@@ -49,17 +52,26 @@ class StereoTracker:
             maxLevel=self.config.pyramid_levels,
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
         )
+        self._lk_stereo = dict(self._lk, maxLevel=self.config.stereo_pyramid_levels)
+
+    def _round_trip(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray, lk: dict):
+        """KLT from a to b, then back from b to a for the points that made it there: the points in b
+        (N, 2) and which of them came back to within `fb_max_px` of where they started."""
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2), None, **lk)
+        p1 = p1.reshape(-1, 2)
+        ok = st.ravel() == 1
+        idx = np.flatnonzero(ok)
+        if len(idx):
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1[idx].reshape(-1, 1, 2), None, **lk)
+            fb = np.linalg.norm(back.reshape(-1, 2) - pts[idx], axis=1)
+            ok[idx] = (st2.ravel() == 1) & (fb < self.config.fb_max_px)
+        return p1, ok
 
     def _track(self, prev: np.ndarray, cur: np.ndarray) -> None:
         if not len(self._pts):
             return
-        p0 = self._pts.reshape(-1, 1, 2)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **self._lk)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **self._lk)
-        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        p1, ok = self._round_trip(prev, cur, self._pts, self._lk)
         h, w = cur.shape
-        p1 = p1.reshape(-1, 2)
-        ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < self.config.fb_max_px)
         ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] < h - 1)
         if ok.sum() >= 12:
             _, inl = cv2.findFundamentalMat(
@@ -95,13 +107,8 @@ class StereoTracker:
         out = np.full((len(self._pts), 2), np.nan)
         if not len(self._pts):
             return out
-        p0 = self._pts.reshape(-1, 1, 2)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(left, right, p0, None, **self._lk)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(right, left, p1, None, **self._lk)
-        p1 = p1.reshape(-1, 2)
-        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        p1, ok = self._round_trip(left, right, self._pts, self._lk_stereo)
         disparity = self._pts[:, 0] - p1[:, 0]
-        ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < self.config.fb_max_px)
         ok &= np.abs(p1[:, 1] - self._pts[:, 1]) < self.config.stereo_row_px
         ok &= disparity > self.config.min_disparity_px
         out[ok] = p1[ok]

@@ -19,6 +19,9 @@ from actors.estimator.zupt import RestDetector, ZuptConfig, zupt_update
 from actors.frames import quat_from_matrix
 from actors.messages import CameraIntrinsics
 
+# The published covariance: position, velocity, attitude (state order is attitude, velocity, position).
+_POSE_ROWS, _POSE_COLS = np.ix_(np.r_[6:9, 3:6, 0:3], np.r_[6:9, 3:6, 0:3])
+
 
 @dataclass(frozen=True)
 class VioConfig:
@@ -72,7 +75,9 @@ class Vio:
         self.config = config or VioConfig()
         self.initial_position = np.asarray(initial_position_m, dtype=float)
         self.initial_yaw = float(initial_yaw_rad)
-        self.state: FilterState | None = None
+        self._state: FilterState | None = None
+        # IMU samples not yet applied to the state, taken in one batch when the state is next looked at
+        self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []
         self.tracker = StereoTracker(self.config.tracker)
         self.stats = VioStats()
         self._init_samples: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -83,7 +88,28 @@ class Vio:
 
     @property
     def initialized(self) -> bool:
-        return self.state is not None
+        return self._state is not None
+
+    @property
+    def state(self) -> FilterState | None:
+        """The filter state, brought up to the last IMU sample."""
+        if self._pending:
+            self._apply_pending()
+        return self._state
+
+    def _apply_pending(self) -> None:
+        """Propagate through the buffered samples: each step takes the mean of a sample and the one
+        before it over the time since the state's stamp (a sample not after that stamp is skipped)."""
+        st, pending = self._state, self._pending
+        self._pending = []
+        stamps = np.array([st.stamp_ns] + [p[0] for p in pending], np.int64)
+        acc = np.array([self._last_imu[0]] + [p[1] for p in pending])
+        gyro = np.array([self._last_imu[1]] + [p[2] for p in pending])
+        dt = (stamps[1:] - np.maximum.accumulate(stamps)[:-1]) * 1e-9
+        st.propagate(0.5 * (acc[:-1] + acc[1:]), 0.5 * (gyro[:-1] + gyro[1:]), dt, self.config.noise)
+        st.stamp_ns = max(st.stamp_ns, int(stamps[-1]))
+        self.stats.imu_steps += int(np.count_nonzero(dt > 0))
+        self._last_imu = (acc[-1], gyro[-1])
 
     # -- IMU ----------------------------------------------------------------------------------
     def _initialize(self) -> None:
@@ -101,31 +127,26 @@ class Vio:
         cov[12:15, 12:15] = np.eye(3) * c.initial_accel_bias_sigma_mps2**2
         # The measured specific force at rest is R^T (-g) + b_a: attribute its residual to the bias.
         accel_bias = acc - rot.T @ (-GRAVITY)
-        self.state = FilterState(
+        self._state = FilterState(
             stamps[-1], rot, np.zeros(3), self.initial_position.copy(), gyro, accel_bias, cov
         )
 
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
         accel, gyro = np.asarray(accel, float), np.asarray(gyro, float)
-        if self.state is None:
+        if self._state is None:
             self._init_samples.append((stamp_ns, accel, gyro))
             if (stamp_ns - self._init_samples[0][0]) * 1e-9 >= self.config.init_s:
                 self._initialize()
             self._last_imu = (accel, gyro)
             return
-        dt = (stamp_ns - self.state.stamp_ns) * 1e-9
-        if dt > 0:
-            a0, g0 = self._last_imu if self._last_imu is not None else (accel, gyro)
-            self.state.propagate(0.5 * (a0 + accel), 0.5 * (g0 + gyro), dt, self.config.noise)
-            self.state.stamp_ns = stamp_ns
-            self.stats.imu_steps += 1
-        self._last_imu = (accel, gyro)
+        self._pending.append((stamp_ns, accel, gyro))
         if self.config.zupt.enabled:
             window = self._rest.add(stamp_ns, accel, gyro)
             if window is not None:
                 noise = self.config.noise
-                self.at_rest = self._rest.at_rest(window, self.state, noise) and zupt_update(
-                    self.state, window, noise, self.config.zupt
+                state = self.state
+                self.at_rest = self._rest.at_rest(window, state, noise) and zupt_update(
+                    state, window, noise, self.config.zupt
                 )
                 self.stats.zupt_updates += self.at_rest
 
@@ -140,7 +161,7 @@ class Vio:
         body_from_camera: np.ndarray,
     ) -> UpdateStats | None:
         """Track features in a stereo pair and update; None until the filter is initialised."""
-        if self.state is None:
+        if self._state is None:
             return None
         feats = self.tracker.process(left, right)
         return self.add_features(stamp_ns, feats, intrinsics, baseline_m, body_from_camera)
@@ -170,11 +191,11 @@ class Vio:
         k_inv = np.linalg.inv(intrinsics.matrix())
         left_n = (np.c_[feats.left_px, np.ones(len(feats.ids))] @ k_inv.T)[:, :2]
         right_n = (np.c_[feats.right_px, np.ones(len(feats.ids))] @ k_inv.T)[:, :2]
+        matched = ~np.isnan(right_n).any(axis=1)
         seen = set()
-        for fid, ln, rn in zip(feats.ids.tolist(), left_n, right_n):
+        for fid, ln, rn, m in zip(feats.ids.tolist(), left_n, right_n, matched.tolist()):
             seen.add(fid)
-            obs = Observation(clone_stamp, ln, None if np.isnan(rn).any() else rn)
-            self._tracks.setdefault(fid, []).append(obs)
+            self._tracks.setdefault(fid, []).append(Observation(clone_stamp, ln, rn if m else None))
         # Tracks that ended are used now; so are tracks reaching into the clone about to leave.
         ready = [fid for fid in self._tracks if fid not in seen]
         oldest = st.clones[0].stamp_ns if len(st.clones) > self.config.max_clones else None
@@ -202,9 +223,12 @@ class Vio:
 
     # -- output ---------------------------------------------------------------------------------
     def pose(self):
-        """(position, quaternion wxyz, velocity, body rate, 9x9 covariance of p, v, attitude)."""
+        """(position, quaternion wxyz, velocity, body rate, 9x9 covariance of p, v, attitude).
+
+        The pose is that of the last IMU sample. The covariance is the filter's as of its last use
+        (the last image or rest window, at most a frame period old): bringing it up to date at the
+        odometry rate would cost more than the rest of the IMU path together."""
         st = self.state
         gyro = self._last_imu[1] if self._last_imu is not None else np.zeros(3)
-        idx = np.r_[6:9, 3:6, 0:3]
-        cov = st.cov[np.ix_(idx, idx)]
+        cov = st.cov[_POSE_ROWS, _POSE_COLS]
         return st.position.copy(), quat_from_matrix(st.rotation), st.velocity.copy(), gyro - st.gyro_bias, cov
