@@ -1,6 +1,6 @@
 """The estimator's batched routines against plain references: the MSCKF steps against the per-feature
 loops of `msckf_reference`, batched IMU propagation against one full-covariance step at a time, and the
-batched exponential map against scipy's rotations."""
+exponential map against scipy's rotations."""
 
 import numpy as np
 from hypothesis import given, settings
@@ -23,7 +23,7 @@ from actors.estimator.msckf import (
     triangulate,
     views,
 )
-from actors.estimator.so3 import exp_so3, exp_so3_batch, skew
+from actors.estimator.so3 import exp_so3, skew
 
 RIG = StereoRig(BODY_FROM_CAMERA, 0.095)
 
@@ -208,6 +208,6 @@ def test_batched_propagation_matches_one_full_covariance_step_at_a_time(seed, ba
         max_size=8,
     )
 )
-def test_batched_exponential_map_matches_scipy(vectors):
-    phi = np.array(vectors)
-    assert np.allclose(exp_so3_batch(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-14)
+def test_exponential_map_matches_scipy(vectors):
+    for phi in vectors:
+        assert np.allclose(exp_so3(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-14)

@@ -18,9 +18,11 @@ class TrackerConfig:
     min_distance_px: int = 15
     quality: float = 0.01
     window_px: int = 21
-    pyramid_levels: int = 3
+    # Two levels above a 320 x 240 image follow about 70 px of motion, more than a 15 Hz frame holds; a
+    # third (40 x 30) is mostly window, where KLT spends its iterations for nothing.
+    pyramid_levels: int = 2
     # Left to right the search is along a row and short (a 95 mm baseline: about 16 px at 1 m at
-    # 320 px wide), so two levels above the image cover it.
+    # 320 px wide).
     stereo_pyramid_levels: int = 2
     fb_max_px: float = 1.0  # forward-backward disagreement that drops a track
     ransac_px: float = 1.5

@@ -6,12 +6,13 @@ Error state (right perturbation R = R_hat Exp(dtheta)), ordered
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
 
-from actors.estimator.so3 import exp_so3, exp_so3_batch, orthonormalize, skew_batch
+from actors.estimator.so3 import exp_so3, exp_so3_rows, orthonormalize, skew_batch
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 IMU_DIM = 15
@@ -60,56 +61,86 @@ class FilterState:
     cov: np.ndarray  # (15 + 6 N) square; up to date after flush()
     clones: list[Clone] = field(default_factory=list)
     _phi: np.ndarray | None = None  # transition since the cross terms were last brought up to date
-    # IMU steps whose covariance part waits for flush(): (dr, r0, bias-corrected accel, dt, Q diagonal)
+    # IMU steps whose covariance part waits for flush(), and the noise model they were taken with
     _steps: list = field(default_factory=list)
+    _steps_noise: ImuNoiseModel | None = None
 
     def clone_index(self, k: int) -> int:
         return IMU_DIM + CLONE_DIM * k
 
     # -- propagation ------------------------------------------------------------------------
     def propagate(self, accel, gyro, dt, noise: ImuNoiseModel) -> None:
-        """IMU steps, one or a batch (accel and gyro (N, 3), dt (N,)), by the midpoint rule; steps
-        with dt <= 0 are skipped.
+        """IMU steps, one or a batch (accel and gyro (N, 3), dt (N,)), by the midpoint rule (the
+        inputs are the means over each step); steps with dt <= 0 are skipped."""
+        dts = np.atleast_1d(np.asarray(dt, float)).tolist()
+        accs = np.reshape(accel, (-1, 3)).tolist()
+        gyros = np.reshape(gyro, (-1, 3)).tolist()
+        self.propagate_steps([(*a, *g, h) for a, g, h in zip(accs, gyros, dts)], noise)
 
-        The nominal state moves now. The covariance waits for `flush`, which every use of it calls
-        first: then all the steps since the last one are taken together, which matters because at
-        these sizes a numpy call costs more than its arithmetic."""
-        dt = np.atleast_1d(np.asarray(dt, float))
-        accel, gyro = np.reshape(accel, (-1, 3)), np.reshape(gyro, (-1, 3))
-        if not (dt > 0).all():
-            keep = dt > 0
-            accel, gyro, dt = accel[keep], gyro[keep], dt[keep]
-        n = len(dt)
-        if n == 0:
+    def propagate_steps(self, steps, noise: ImuNoiseModel) -> None:
+        """`propagate` for steps given as Python floats (ax, ay, az, wx, wy, wz, dt).
+
+        The nominal state moves now, on Python floats: per step it is a few hundred flops on
+        3-vectors, where each numpy call would cost more than its arithmetic. The covariance waits
+        for `flush` (every use of it calls it first), which takes all the steps since the last one
+        in a few batched numpy calls."""
+        if self._steps and noise != self._steps_noise:
+            self._propagate_covariance()
+        self._steps_noise = noise
+        bgx, bgy, bgz = self.gyro_bias.tolist()
+        bax, bay, baz = self.accel_bias.tolist()
+        r = self.rotation.ravel().tolist()
+        vx, vy, vz = self.velocity.tolist()
+        px, py, pz = self.position.tolist()
+        gz = float(GRAVITY[2])
+        waiting = self._steps
+        elapsed = 0.0
+        for ax, ay, az, wx, wy, wz, h in steps:
+            if h <= 0.0:
+                continue
+            ax, ay, az = ax - bax, ay - bay, az - baz
+            d = exp_so3_rows((wx - bgx) * h, (wy - bgy) * h, (wz - bgz) * h)
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+            d00, d01, d02, d10, d11, d12, d20, d21, d22 = d
+            n = (
+                r00 * d00 + r01 * d10 + r02 * d20,
+                r00 * d01 + r01 * d11 + r02 * d21,
+                r00 * d02 + r01 * d12 + r02 * d22,
+                r10 * d00 + r11 * d10 + r12 * d20,
+                r10 * d01 + r11 * d11 + r12 * d21,
+                r10 * d02 + r11 * d12 + r12 * d22,
+                r20 * d00 + r21 * d10 + r22 * d20,
+                r20 * d01 + r21 * d11 + r22 * d21,
+                r20 * d02 + r21 * d12 + r22 * d22,
+            )
+            # world acceleration: the mean of the rotations at the two ends applied to a, plus gravity
+            awx = 0.5 * ((r00 + n[0]) * ax + (r01 + n[1]) * ay + (r02 + n[2]) * az)
+            awy = 0.5 * ((r10 + n[3]) * ax + (r11 + n[4]) * ay + (r12 + n[5]) * az)
+            awz = 0.5 * ((r20 + n[6]) * ax + (r21 + n[7]) * ay + (r22 + n[8]) * az) + gz
+            hh = 0.5 * h * h
+            px, py, pz = px + vx * h + awx * hh, py + vy * h + awy * hh, pz + vz * h + awz * hh
+            vx, vy, vz = vx + awx * h, vy + awy * h, vz + awz * h
+            waiting.append((*d, *r, ax, ay, az, h))
+            r = n
+            elapsed += h
+        if elapsed == 0.0:
             return
-        t1 = dt[:, None]
-        a = accel - self.accel_bias
-        dr = exp_so3_batch((gyro - self.gyro_bias) * t1)
-        rot = np.empty((n + 1, 3, 3))
-        rot[0] = self.rotation
-        for k in range(n):
-            np.matmul(rot[k], dr[k], out=rot[k + 1])
-        r0 = rot[:-1]
-        dv = (0.5 * np.einsum("kij,kj->ki", r0 + rot[1:], a) + GRAVITY) * t1  # world acceleration x dt
-        # p' = p + v T + sum_k (sum_{j<k} dv_j + dv_k / 2) dt_k: the midpoint rule summed over the steps
-        cum = np.cumsum(dv, axis=0)
-        self.position = self.position + self.velocity * dt.sum() + dt @ (cum - 0.5 * dv)
-        self.velocity = self.velocity + cum[-1]
-        self.rotation = rot[-1]
-        self._steps.append((dr, r0, a, t1, t1 * _noise_rates(noise)))
-        self.stamp_ns += int(round(float(dt.sum()) * 1e9))
+        self.rotation = np.array(r).reshape(3, 3)
+        self.velocity = np.array([vx, vy, vz])
+        self.position = np.array([px, py, pz])
+        self.stamp_ns += int(round(elapsed * 1e9))
 
     def _propagate_covariance(self) -> None:
         """The IMU block over the waiting steps, P' = F P F^T + sum_k G_k Q_k G_k^T, with F the
-        product of the steps' transitions and G_k that of the steps after k: one 15x15 product a step.
-        The clones' cross terms only need F, kept for `flush`."""
-        steps, self._steps = self._steps, []
-        if len(steps) == 1:
-            dr, r0, a, t1, q = steps[0]
-        else:
-            dr, r0, a, t1, q = (np.concatenate(parts) for parts in zip(*steps))
-        n = len(dr)
-        t1 = t1[:, :, None]
+        product of the steps' transitions and G_k that of the steps after k. The products come from a
+        doubling scan (log2 N batched products instead of N single ones), and the noise sum is one
+        product M M^T with M = [G_0 Q_0^1/2, ..., G_N-1 Q_N-1^1/2]. The clones' cross terms only
+        need F, kept for `flush`."""
+        n = len(self._steps)
+        rows = np.fromiter(itertools.chain.from_iterable(self._steps), float, 22 * n).reshape(n, 22)
+        self._steps = []  # each row: dr, r0 (row by row), bias-corrected accel, dt
+        dr, r0 = rows[:, 0:9].reshape(n, 3, 3), rows[:, 9:18].reshape(n, 3, 3)
+        a, t1 = rows[:, 18:21], rows[:, 21:22, None]
         ra = np.concatenate([r0 @ skew_batch(a), r0], axis=2)  # (N, 3, 6): columns theta, then ba
         eye_dt = _EYE3 * t1
         # phi_k: dtheta' = dr^T dtheta - dt dbg; dv' = dv - r0 [a]x dt dtheta - r0 dt dba;
@@ -120,15 +151,18 @@ class FilterState:
         phi[:, 6:9, 3:6] = eye_dt
         phi[:, 3:6, _THETA_BA] = -ra * t1
         phi[:, 6:9, _THETA_BA] = -ra * (0.5 * t1 * t1)
-        after = np.empty_like(phi)  # after[k]: the transition of the steps after k
-        after[-1] = _EYE15
-        for k in range(n - 2, -1, -1):
-            np.matmul(after[k + 1], phi[k + 1], out=after[k])
-        total = after[0] @ phi[0]
+        suffix = phi  # suffix[k] becomes phi[N-1] ... phi[k]
+        d = 1
+        while d < n:
+            suffix[: n - d] = suffix[d:] @ suffix[: n - d]
+            d *= 2
+        total = suffix[0]
+        m = np.empty((n, IMU_DIM, IMU_DIM))  # G_k Q_k^1/2, G_k = suffix[k + 1] and G_N-1 = I
+        m[:-1] = suffix[1:] * np.sqrt(t1[:-1] * _noise_rates(self._steps_noise))
+        m[-1] = np.diag(np.sqrt(t1[-1, 0, 0] * _noise_rates(self._steps_noise)))
+        m = np.swapaxes(m, 0, 1).reshape(IMU_DIM, -1)
         p = self.cov
-        p[:IMU_DIM, :IMU_DIM] = total @ p[:IMU_DIM, :IMU_DIM] @ total.T + (
-            (after * q[:, None, :]) @ np.swapaxes(after, 1, 2)
-        ).sum(axis=0)
+        p[:IMU_DIM, :IMU_DIM] = total @ p[:IMU_DIM, :IMU_DIM] @ total.T + m @ m.T
         if p.shape[0] > IMU_DIM:
             self._phi = total if self._phi is None else total @ self._phi
 
@@ -174,10 +208,13 @@ class FilterState:
         self.position = self.position + dx[6:9]
         self.gyro_bias = self.gyro_bias + dx[9:12]
         self.accel_bias = self.accel_bias + dx[12:15]
+        if not self.clones:
+            return
+        d = dx[IMU_DIM:].reshape(-1, CLONE_DIM)
+        rot = orthonormalize(np.array([c.rotation @ exp_so3(d[k, 0:3]) for k, c in enumerate(self.clones)]))
         for k, c in enumerate(self.clones):
-            i = self.clone_index(k)
-            c.rotation = orthonormalize(c.rotation @ exp_so3(dx[i : i + 3]))
-            c.position = c.position + dx[i + 3 : i + 6]
+            c.rotation = rot[k]
+            c.position = c.position + d[k, 3:6]
 
     def ekf_update(self, h: np.ndarray, r: np.ndarray, sigma, max_gamma: float | None = None) -> bool:
         """A linear update with independent measurement noise (one sigma, or one per row); Joseph form

@@ -85,36 +85,25 @@ def _clone_poses(state: FilterState) -> tuple[np.ndarray, np.ndarray]:
 def views(state: FilterState, tracks: list[list[Observation]], rig: StereoRig) -> Views:
     """The rows of every track's observations whose clone is still in the window."""
     index = {c.stamp_ns: k for k, c in enumerate(state.clones)}
-    track, clone, offset, xy = [], [], [], []
+    b = rig.baseline_m
+    meta, xy = [], []  # (track, clone, offset) and the measured point of each row
     for t, obs in enumerate(tracks):
         for o in obs:
             k = index.get(o.clone_stamp_ns)
             if k is None:
                 continue
-            track.append(t)
-            clone.append(k)
-            offset.append(0.0)
+            meta.append((t, k, 0.0))
             xy.append(o.left)
             if o.right is not None:
-                track.append(t)
-                clone.append(k)
-                offset.append(rig.baseline_m)
+                meta.append((t, k, b))
                 xy.append(o.right)
+    meta_a = np.array(meta, float).reshape(-1, 3)
+    track, clone, offset = meta_a[:, 0].astype(np.int64), meta_a[:, 1].astype(np.int64), meta_a[:, 2]
     rot, pos = _clone_poses(state)
     r_bc, t_bc = rig.body_from_camera[:3, :3], rig.body_from_camera[:3, 3]
-    clone_a = np.asarray(clone, np.int64)
-    offset_a = np.asarray(offset, float)
-    r_wc = (rot @ r_bc)[clone_a]
-    centre = (pos + rot @ t_bc)[clone_a] + r_wc[:, :, 0] * offset_a[:, None]
-    return Views(
-        len(tracks),
-        np.asarray(track, np.int64),
-        clone_a,
-        r_wc,
-        centre,
-        offset_a,
-        np.asarray(xy, float).reshape(-1, 2),
-    )
+    r_wc = (rot @ r_bc)[clone]
+    centre = (pos + rot @ t_bc)[clone] + r_wc[:, :, 0] * offset[:, None]
+    return Views(len(tracks), track, clone, r_wc, centre, offset, np.array(xy, float).reshape(-1, 2))
 
 
 def _per_track_sum(values: np.ndarray, track: np.ndarray, n_tracks: int) -> np.ndarray:

@@ -1,6 +1,8 @@
-"""Rotation helpers: skew matrices and the exponential map, for one vector or a batch of them."""
+"""Rotation helpers: skew matrices (one or a batch) and the exponential map."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -22,23 +24,39 @@ def skew_batch(v: np.ndarray) -> np.ndarray:
     return np.einsum("ijk,nk->nij", -_EPS, v)
 
 
-def exp_so3_batch(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues for each row of phi (N, 3): (N, 3, 3) rotation matrices.
+def exp_so3_rows(x: float, y: float, z: float) -> tuple[float, ...]:
+    """Rodrigues on Python floats: the rotation matrix of (x, y, z), row by row (9 floats).
 
-    Written plainly, sin(t)/t and (1 - cos t)/t^2 lose nothing that matters: where (1 - cos t)
-    cancels, its absolute error of about 1e-16 is multiplied by K^2 ~ t^2. Only t = 0 needs a guard
-    (any finite coefficient times K = 0)."""
-    angle = np.sqrt(np.einsum("ni,ni->n", phi, phi))[:, None, None]
-    angle = angle + (angle == 0.0)
-    k = skew_batch(phi)
-    return _EYE3 + (np.sin(angle) / angle) * k + ((1.0 - np.cos(angle)) / (angle * angle)) * (k @ k)
+    I + sin(t)/t K + (1 - cos t)/t^2 K^2 with K^2 = v v^T - t^2 I. For one small rotation, plain float
+    arithmetic costs a fraction of a numpy call. Written plainly, (1 - cos t)/t^2 loses nothing that
+    matters: where it cancels, its absolute error of about 1e-16 multiplies K^2 ~ t^2."""
+    t2 = x * x + y * y + z * z
+    if t2 > 0.0:
+        t = math.sqrt(t2)
+        a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t2
+    else:
+        a, b = 1.0, 0.5
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return (
+        1.0 + b * (x * x - t2),
+        bxy - a * z,
+        bxz + a * y,
+        bxy + a * z,
+        1.0 + b * (y * y - t2),
+        byz - a * x,
+        bxz - a * y,
+        byz + a * x,
+        1.0 + b * (z * z - t2),
+    )
 
 
 def exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rodrigues: the rotation matrix of a rotation vector."""
-    return exp_so3_batch(np.reshape(np.asarray(phi, float), (1, 3)))[0]
+    x, y, z = np.asarray(phi, float).tolist()
+    return np.array(exp_so3_rows(x, y, z)).reshape(3, 3)
 
 
 def orthonormalize(r: np.ndarray) -> np.ndarray:
+    """The nearest rotation to r (3, 3), or to each of a stack (N, 3, 3)."""
     u, _, vt = np.linalg.svd(r)
     return u @ vt

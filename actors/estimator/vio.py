@@ -102,14 +102,27 @@ class Vio:
         before it over the time since the state's stamp (a sample not after that stamp is skipped)."""
         st, pending = self._state, self._pending
         self._pending = []
-        stamps = np.array([st.stamp_ns] + [p[0] for p in pending], np.int64)
-        acc = np.array([self._last_imu[0]] + [p[1] for p in pending])
-        gyro = np.array([self._last_imu[1]] + [p[2] for p in pending])
-        dt = (stamps[1:] - np.maximum.accumulate(stamps)[:-1]) * 1e-9
-        st.propagate(0.5 * (acc[:-1] + acc[1:]), 0.5 * (gyro[:-1] + gyro[1:]), dt, self.config.noise)
-        st.stamp_ns = max(st.stamp_ns, int(stamps[-1]))
-        self.stats.imu_steps += int(np.count_nonzero(dt > 0))
-        self._last_imu = (acc[-1], gyro[-1])
+        (pax, pay, paz), (pgx, pgy, pgz) = self._last_imu[0].tolist(), self._last_imu[1].tolist()
+        last = st.stamp_ns
+        steps = []
+        for stamp, (ax, ay, az), (gx, gy, gz) in pending:
+            steps.append(
+                (
+                    0.5 * (pax + ax),
+                    0.5 * (pay + ay),
+                    0.5 * (paz + az),
+                    0.5 * (pgx + gx),
+                    0.5 * (pgy + gy),
+                    0.5 * (pgz + gz),
+                    (stamp - last) * 1e-9,
+                )
+            )
+            self.stats.imu_steps += stamp > last
+            last = max(last, stamp)
+            pax, pay, paz, pgx, pgy, pgz = ax, ay, az, gx, gy, gz
+        st.propagate_steps(steps, self.config.noise)
+        st.stamp_ns = last
+        self._last_imu = (np.array([pax, pay, paz]), np.array([pgx, pgy, pgz]))
 
     # -- IMU ----------------------------------------------------------------------------------
     def _initialize(self) -> None:
@@ -139,7 +152,7 @@ class Vio:
                 self._initialize()
             self._last_imu = (accel, gyro)
             return
-        self._pending.append((stamp_ns, accel, gyro))
+        self._pending.append((stamp_ns, accel.tolist(), gyro.tolist()))
         if self.config.zupt.enabled:
             window = self._rest.add(stamp_ns, accel, gyro)
             if window is not None:

@@ -1,5 +1,11 @@
-"""Estimator speed: microseconds per IMU step and milliseconds per stereo update, beside baselines
-measured in the same run (a bare 15x15 covariance product; OpenCV's pyramidal KLT on the same frames)."""
+"""Estimator speed: microseconds per IMU sample and milliseconds per stereo update, beside baselines
+measured in the same run (a bare 15x15 covariance product; OpenCV's pyramidal KLT on the same frames).
+
+The IMU is fed as the estimator actor feeds it: odometry out every 4th sample (100 Hz at 400 Hz) and
+the covariance brought up to date every 27th (what a 15 Hz frame does), so the figure holds all the
+IMU's work however the filter batches it. Each figure is given in wall time and in CPU time of this
+process (the machines are shared: CPU time moves less with the neighbours' load).
+"""
 
 from __future__ import annotations
 
@@ -37,12 +43,18 @@ def run(quick: bool = False) -> BenchResult:
     # would be skipped as taken at rest and the update figure would measure nothing.
     vio = Vio(VioConfig(zupt=ZuptConfig(enabled=False)), initial_position_m=(0.0, 3.0, 2.0))
     g = np.array([0.0, 0.0, 9.81])
-    for k in range(200):  # level at rest
+    for k in range(201):  # level at rest (the filter starts after 0.5 s)
         vio.add_imu(k * 2_500_000, g, np.zeros(3))
-    t0 = time.perf_counter()
-    for k in range(200, 200 + n_imu):
+    w0, c0 = time.perf_counter(), time.process_time()
+    for k in range(201, 201 + n_imu):
         vio.add_imu(k * 2_500_000, g + 0.01 * np.sin(k), np.full(3, 0.001))
-    imu_us = (time.perf_counter() - t0) / n_imu * 1e6
+        if k % 4 == 0:
+            vio.pose()
+        if k % 27 == 0:
+            vio.state.flush()
+    vio.state.flush()
+    imu_us = (time.perf_counter() - w0) / n_imu * 1e6
+    imu_cpu_us = (time.process_time() - c0) / n_imu * 1e6
 
     p = np.eye(15)
     phi = np.eye(15) + 0.001
@@ -55,10 +67,11 @@ def run(quick: bool = False) -> BenchResult:
     intr = CameraIntrinsics.from_fov(320, 240, 87.0)
     frames = _frames(n_frames, intr)
     stamp = vio.state.stamp_ns
-    t0 = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     for k, (left, right) in enumerate(frames):
         vio.add_stereo(stamp + k * 66_666_667, left, right, intr, 0.095, BODY_FROM_CAMERA)
-    update_ms = (time.perf_counter() - t0) / n_frames * 1e3
+    update_ms = (time.perf_counter() - w0) / n_frames * 1e3
+    update_cpu_ms = (time.process_time() - c0) / n_frames * 1e3
 
     pts = cv2.goodFeaturesToTrack(frames[0][0], 150, 0.01, 15).astype(np.float32)
     t0 = time.perf_counter()
@@ -68,20 +81,23 @@ def run(quick: bool = False) -> BenchResult:
 
     figures = {
         "imu_step_us": imu_us,
+        "imu_step_cpu_us": imu_cpu_us,
         "raw_covariance_product_us": raw_cov_us,
         "image_update_ms": update_ms,
+        "image_update_cpu_ms": update_cpu_ms,
         "raw_klt_ms": klt_ms,
         "features_used_per_frame": vio.stats.features_used / max(vio.stats.frames, 1),
+        "features_rejected_per_frame": vio.stats.features_rejected / max(vio.stats.frames, 1),
     }
     rows = [
         (
-            "IMU propagation step (state + covariance)",
-            f"{imu_us:.1f} us",
+            "IMU sample (propagation, covariance, 100 Hz odometry)",
+            f"{imu_us:.1f} us ({imu_cpu_us:.1f} us CPU)",
             f"{imu_us / raw_cov_us:.1f}x a bare 15x15 P' = F P F^T",
         ),
         (
             "stereo update (KLT, stereo match, MSCKF)",
-            f"{update_ms:.1f} ms",
+            f"{update_ms:.1f} ms ({update_cpu_ms:.1f} ms CPU)",
             f"{update_ms / klt_ms:.1f}x one pyramidal KLT pass",
         ),
         (
