@@ -29,9 +29,9 @@ class TrackerConfig:
     stereo_row_px: float = 1.5  # rectified: a right match must sit on the left point's row
     min_disparity_px: float = 0.25
     # Shi-Tomasi score (cv2.cornerMinEigenVal, 5 px block, 8-bit image) a new corner must reach. `quality`
-    # is relative to the frame's best corner, so a textureless view (bare ground, sky) would still yield
-    # `max_features` corners of sensor noise, which KLT "tracks" to random places; noise scores below
-    # about 3e-4 here, real corners above 5e-3.
+    # is relative to the best corner where new ones may go, so a textureless view (bare ground, sky) would
+    # still yield `max_features` corners of sensor noise, which KLT "tracks" to random places; noise
+    # scores below about 3e-4 here, real corners above 5e-3.
     min_eigenvalue: float = 1e-3
 
 
@@ -55,6 +55,9 @@ class StereoTracker:
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
         )
         self._lk_stereo = dict(self._lk, maxLevel=self.config.stereo_pyramid_levels)
+        # The way back only has to tell a track within `fb_max_px` of its start from one that is not:
+        # a tenth of that is precision enough, and it stops KLT well before the forward pass's 0.01 px.
+        self._back = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.1 * self.config.fb_max_px)
 
     def _round_trip(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray, lk: dict):
         """KLT from a to b, then back from b to a for the points that made it there: the points in b
@@ -64,7 +67,9 @@ class StereoTracker:
         ok = st.ravel() == 1
         idx = np.flatnonzero(ok)
         if len(idx):
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1[idx].reshape(-1, 1, 2), None, **lk)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(
+                b, a, p1[idx].reshape(-1, 1, 2), None, **dict(lk, criteria=self._back)
+            )
             fb = np.linalg.norm(back.reshape(-1, 2) - pts[idx], axis=1)
             ok[idx] = (st2.ravel() == 1) & (fb < self.config.fb_max_px)
         return p1, ok
@@ -88,19 +93,19 @@ class StereoTracker:
         need = self.config.max_features - len(self._pts)
         if need <= 0:
             return
-        best = float(cv2.cornerMinEigenVal(cur, 5).max())
-        if best < self.config.min_eigenvalue:
-            return  # nothing but noise to track
-        quality = max(self.config.quality, self.config.min_eigenvalue / best)
         mask = np.full(cur.shape, 255, np.uint8)
         for x, y in self._pts:
             cv2.circle(mask, (int(x), int(y)), self.config.min_distance_px, 0, -1)
-        corners = cv2.goodFeaturesToTrack(
-            cur, need, quality, self.config.min_distance_px, mask=mask, blockSize=5
+        corners, score = cv2.goodFeaturesToTrackWithQuality(
+            cur, need, self.config.quality, self.config.min_distance_px, mask, blockSize=5
         )
-        if corners is None:
+        if corners is None or not len(corners):
             return
-        corners = corners.reshape(-1, 2).astype(np.float32)
+        # Corners come strongest first and each is kept or dropped before weaker ones are looked at,
+        # so dropping those under the floor afterwards gives what a detector with that floor would.
+        corners = corners.reshape(-1, 2)[score.ravel() >= self.config.min_eigenvalue].astype(np.float32)
+        if not len(corners):
+            return  # nothing but noise to track
         self._pts = np.concatenate([self._pts, corners])
         self._ids = np.concatenate([self._ids, np.arange(self._next_id, self._next_id + len(corners))])
         self._next_id += len(corners)

@@ -222,10 +222,11 @@ class Vio:
         stats = msckf_update(st, [t for t in used if len(t) >= 2], rig, sigma, self.config.chi2_prob)
         if oldest is not None:
             st.marginalize(0)
-            for fid in list(self._tracks):
-                obs = [o for o in self._tracks[fid] if o.clone_stamp_ns != oldest]
-                if obs:
-                    self._tracks[fid] = obs
+            # A track holds one observation a clone, oldest first: only its first can be of that clone.
+            for fid in [f for f, obs in self._tracks.items() if obs[0].clone_stamp_ns == oldest]:
+                obs = self._tracks[fid]
+                if len(obs) > 1:
+                    del obs[0]
                 else:
                     del self._tracks[fid]
         self.stats.frames += 1
