@@ -2,6 +2,8 @@
 loops of `msckf_reference`, batched IMU propagation against one full-covariance step at a time, and the
 exponential map against scipy's rotations."""
 
+import copy
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -13,7 +15,7 @@ from msckf_reference import views as ref_views
 from scipy.spatial.transform import Rotation
 from vio_scenario import BODY_FROM_CAMERA
 
-from actors.estimator.imu_state import GRAVITY, IMU_DIM, FilterState, ImuNoiseModel
+from actors.estimator.imu_state import GRAVITY, IMU_DIM, MAX_WAITING_STEPS, FilterState, ImuNoiseModel
 from actors.estimator.msckf import (
     Observation,
     StereoRig,
@@ -24,6 +26,8 @@ from actors.estimator.msckf import (
     views,
 )
 from actors.estimator.so3 import exp_so3, skew
+from actors.estimator.vio import Vio, VioConfig
+from actors.estimator.zupt import ZuptConfig
 
 RIG = StereoRig(BODY_FROM_CAMERA, 0.095)
 
@@ -211,3 +215,54 @@ def test_batched_propagation_matches_one_full_covariance_step_at_a_time(seed, ba
 def test_exponential_map_matches_scipy(vectors):
     for phi in vectors:
         assert np.allclose(exp_so3(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-14)
+
+
+def test_buffered_imu_samples_give_the_state_of_one_step_a_sample():
+    """Vio applies its buffered samples in one batch; stepping a copy of the filter sample by sample,
+    with the mean of each sample and the one before it, gives the same state (a repeated or late stamp
+    is held, not stepped)."""
+    rng = np.random.default_rng(5)
+    vio = Vio(VioConfig(zupt=ZuptConfig(enabled=False)))
+    g = np.array([0.0, 0.0, 9.81])
+    for k in range(201):
+        vio.add_imu(k * 2_500_000, g, np.zeros(3))
+    ref = copy.deepcopy(vio.state)
+    steps_before, ref_steps = vio.stats.imu_steps, 0
+    prev = (g, np.zeros(3))
+    stamps = [201 * 2_500_000 + k * 2_500_000 for k in range(300)]
+    stamps[40] = stamps[39]  # a repeated stamp
+    stamps[90] = stamps[80]  # a late one
+    for k, stamp in enumerate(stamps):
+        acc, gyro = g + rng.normal(0, 0.5, 3), rng.normal(0, 0.3, 3)
+        vio.add_imu(stamp, acc, gyro)
+        dt = (stamp - ref.stamp_ns) * 1e-9
+        if dt > 0:
+            ref.propagate(0.5 * (prev[0] + acc), 0.5 * (prev[1] + gyro), dt, vio.config.noise)
+            ref.stamp_ns = stamp
+            ref_steps += 1
+        prev = (acc, gyro)
+        if k % 7 == 0:
+            vio.pose()
+    st = vio.state
+    st.flush()
+    ref.flush()
+    assert st.stamp_ns == ref.stamp_ns
+    assert np.allclose(st.position, ref.position, atol=1e-12) and np.allclose(st.rotation, ref.rotation)
+    assert np.allclose(st.cov, ref.cov, atol=1e-15, rtol=1e-9)
+    assert vio.stats.imu_steps - steps_before == ref_steps == len(stamps) - 2
+
+
+def test_the_published_covariance_keeps_growing_without_images():
+    """With no images the covariance still follows the IMU, at most MAX_WAITING_STEPS samples behind."""
+    vio = Vio(VioConfig(zupt=ZuptConfig(enabled=False)))
+    g = np.array([0.0, 0.0, 9.81])
+    sigmas = []
+    for k in range(201 + 4 * MAX_WAITING_STEPS):
+        vio.add_imu(k * 2_500_000, g, np.full(3, 0.01))
+        if vio.initialized and k % 4 == 0:
+            sigmas.append(vio.pose()[4][0, 0])
+    assert sigmas[-1] > sigmas[len(sigmas) // 2] > sigmas[0]
+    exact = vio.state
+    exact.flush()
+    behind = exact.cov[6, 6] - sigmas[-1]
+    assert 0 <= behind <= exact.cov[6, 6] - sigmas[-MAX_WAITING_STEPS // 4 - 1]

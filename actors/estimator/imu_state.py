@@ -17,6 +17,10 @@ from actors.estimator.so3 import exp_so3, exp_so3_rows, orthonormalize, skew_bat
 GRAVITY = np.array([0.0, 0.0, -9.81])
 IMU_DIM = 15
 CLONE_DIM = 6
+# IMU steps the covariance may lag behind the mean (0.32 s at 400 Hz). Images (27 steps apart at 15 Hz)
+# and rest windows (80) bring it up to date sooner; without them, a camera that stops must not freeze
+# the covariance that the flight manager watches.
+MAX_WAITING_STEPS = 128
 _EYE3 = np.eye(3)
 _EYE15 = np.eye(IMU_DIM)
 _THETA_BA = np.r_[0:3, 12:15]
@@ -123,6 +127,8 @@ class FilterState:
             waiting.append((*d, *r, ax, ay, az, h))
             r = n
             elapsed += h
+        if len(waiting) >= MAX_WAITING_STEPS:
+            self._propagate_covariance()
         if elapsed == 0.0:
             return
         self.rotation = np.array(r).reshape(3, 3)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from actors.estimator.features import FrameFeatures, StereoTracker, TrackerConfig
-from actors.estimator.imu_state import GRAVITY, IMU_DIM, FilterState, ImuNoiseModel
+from actors.estimator.imu_state import GRAVITY, IMU_DIM, MAX_WAITING_STEPS, FilterState, ImuNoiseModel
 from actors.estimator.msckf import Observation, StereoRig, UpdateStats, msckf_update
 from actors.estimator.zupt import RestDetector, ZuptConfig, zupt_update
 from actors.frames import quat_from_matrix
@@ -153,6 +153,8 @@ class Vio:
             self._last_imu = (accel, gyro)
             return
         self._pending.append((stamp_ns, accel.tolist(), gyro.tolist()))
+        if len(self._pending) >= MAX_WAITING_STEPS:
+            self._apply_pending()
         if self.config.zupt.enabled:
             window = self._rest.add(stamp_ns, accel, gyro)
             if window is not None:
@@ -240,8 +242,8 @@ class Vio:
         """(position, quaternion wxyz, velocity, body rate, 9x9 covariance of p, v, attitude).
 
         The pose is that of the last IMU sample. The covariance is the filter's as of its last use
-        (the last image or rest window, at most a frame period old): bringing it up to date at the
-        odometry rate would cost more than the rest of the IMU path together."""
+        (the last image or rest window, at most `MAX_WAITING_STEPS` IMU samples old): bringing it up
+        to date at the odometry rate would cost more than the rest of the IMU path together."""
         st = self.state
         gyro = self._last_imu[1] if self._last_imu is not None else np.zeros(3)
         cov = st.cov[_POSE_ROWS, _POSE_COLS]
