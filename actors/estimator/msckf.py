@@ -11,8 +11,10 @@ stacked (padded to the longest track) so numpy's batched linear algebra does the
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 from scipy.stats import chi2
@@ -21,11 +23,12 @@ from actors.estimator.imu_state import CLONE_DIM, IMU_DIM, FilterState
 from actors.estimator.so3 import skew_batch
 
 
-@dataclass(frozen=True)
-class Observation:
+class Observation(NamedTuple):
+    """One feature seen in one clone (a tuple: a frame makes one per tracked feature)."""
+
     clone_stamp_ns: int
-    left: np.ndarray  # (2,) normalised image coordinates (x/z, y/z)
-    right: np.ndarray | None  # (2,) or None
+    left: Sequence[float]  # (2,) normalised image coordinates (x/z, y/z)
+    right: Sequence[float] | None  # (2,) or None
 
 
 @dataclass(frozen=True)

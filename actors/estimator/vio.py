@@ -208,7 +208,7 @@ class Vio:
         right_n = (np.c_[feats.right_px, np.ones(len(feats.ids))] @ k_inv.T)[:, :2]
         matched = ~np.isnan(right_n).any(axis=1)
         seen = set()
-        for fid, ln, rn, m in zip(feats.ids.tolist(), left_n, right_n, matched.tolist()):
+        for fid, ln, rn, m in zip(feats.ids.tolist(), left_n.tolist(), right_n.tolist(), matched.tolist()):
             seen.add(fid)
             self._tracks.setdefault(fid, []).append(Observation(clone_stamp, ln, rn if m else None))
         # Tracks that ended are used now; so are tracks reaching into the clone about to leave.
