@@ -3,15 +3,25 @@
 It parses what arrives with pymavlink (robust parsing: corrupt, truncated and unknown frames are
 counted and skipped), answers COMMAND_LONG / COMMAND_INT with COMMAND_ACK, and streams HEARTBEAT
 (1 Hz, true base_mode and PX4 custom_mode), ATTITUDE, ATTITUDE_QUATERNION, HIGHRES_IMU, SYS_STATUS,
-LOCAL_POSITION_NED, EXTENDED_SYS_STATE and optionally ODOMETRY, and answers TIMESYNC requests with
-its time since boot. Frames are converted only through `actors.frames`.
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE and optionally ODOMETRY, and answers
+TIMESYNC requests with its time since boot. Frames are converted only through `actors.frames`; the
+world's origin sits at a configurable WGS-84 point (pymap3d turns world ENU into latitude, longitude
+and altitude). Home is where the vehicle boots and, as in PX4, where it arms (HOME_POSITION).
+
+What a ground station such as QGroundControl needs besides: the parameter protocol over a few real
+PX4 names (`sim.fc_params`; a set value takes effect where the simulator uses it), MISSION_COUNT 0 for
+any mission list request, MAV_CMD_NAV_TAKEOFF and MAV_CMD_NAV_LAND flown by the built-in position
+controller, and STATUSTEXT for what the pilot should read (arming, modes, failsafes, refusals).
+STATUSTEXT from others on the link (the companion's flight manager) is reassembled and kept in
+`pilot_texts`.
 
 Modes: `hold` (the boot mode; hovers in place when flying), `offboard` (entered only while
 SET_ATTITUDE_TARGET streams faster than `setpoint_min_rate_hz`), `land`. In offboard, a setpoint with
 type_mask bit 128 (ignore attitude) carries body rates (FRD, rad/s) and normalised thrust 0..1, which
 maps linearly to 0..`QuadrotorParams.max_total_thrust_n`; without bit 128 the attitude quaternion is
-tracked instead. When setpoints stop for `offboard_loss_timeout_s`, the failsafe hovers for
-`failsafe_hover_s`, then lands; after landing the vehicle disarms itself.
+tracked instead. When setpoints stop for COM_OF_LOSS_T, the failsafe hovers for `failsafe_hover_s`, then
+lands (or lands at once when COM_OBL_RC_ACT is 4); after landing the vehicle disarms itself. A takeoff
+command climbs (in hold) to its altitude, MIS_TAKEOFF_ALT above home unless the command gives one.
 
 The class holds no clock and does no I/O: `sim.world` feeds it bytes and the vehicle state and
 writes out what it produces, so the same object runs under the sim clock and in real time.
@@ -24,11 +34,13 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
 from actors import frames
 from sim import px4_modes
 from sim.battery import Battery, BatteryParams
+from sim.fc_params import OBL_LAND, ParamTable, px4_specs
 from sim.quadrotor import Quadrotor, QuadrotorParams
 
 ACK = mavlink.MAV_RESULT_ACCEPTED
@@ -50,6 +62,7 @@ _SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
 )
+TEXT_LEN = 50  # STATUSTEXT's text field
 _MAG_ENU_GAUSS = frames.ned_to_enu_xyz(0.21, 0.01, 0.43)  # a mid-latitude field (NED 0.21, 0.01, 0.43)
 
 
@@ -57,13 +70,22 @@ _MAG_ENU_GAUSS = frames.ned_to_enu_xyz(0.21, 0.01, 0.43)  # a mid-latitude field
 class FcConfig:
     system_id: int = 1
     component_id: int = mavlink.MAV_COMP_ID_AUTOPILOT1
-    offboard_loss_timeout_s: float = 1.0  # PX4 COM_OF_LOSS_T
+    # boot values of the parameters (PX4 names in the comments), changeable by PARAM_SET
+    offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
+    offboard_loss_action: int = 0  # COM_OBL_RC_ACT: 0 position, 1 altitude, 5 hold, 4 land
+    max_xy_speed_mps: float = 12.0  # MPC_XY_VEL_MAX, in hold, takeoff and land
+    low_battery_fraction: float = 0.1  # BAT_LOW_THR: below this, a warning and arming is refused
+    takeoff_altitude_m: float = 2.5  # MIS_TAKEOFF_ALT, above home
+    takeoff_speed_mps: float = 1.5  # PX4 MPC_TKO_SPEED
+    # the world's (0, 0, 0) on WGS-84: an orchard near Davis, California (altitude above sea level)
+    origin_lat_deg: float = 38.5382
+    origin_lon_deg: float = -121.7617
+    origin_alt_m: float = 16.0
     failsafe_hover_s: float = 2.0  # then land
     setpoint_min_rate_hz: float = 2.0  # offboard needs setpoints faster than this before the switch
     land_speed_mps: float = 0.7
     disarm_after_land_s: float = 2.0  # PX4 COM_DISARM_LAND
     preflight_disarm_s: float = 10.0  # armed on the ground without taking off; 0 never
-    low_battery_fraction: float = 0.1  # below this, arming is refused
     rates_hz: dict[str, float] = field(
         default_factory=lambda: {
             "HEARTBEAT": 1.0,
@@ -72,6 +94,8 @@ class FcConfig:
             "HIGHRES_IMU": 100.0,
             "SYS_STATUS": 2.0,
             "LOCAL_POSITION_NED": 30.0,
+            "GLOBAL_POSITION_INT": 5.0,
+            "HOME_POSITION": 0.0,  # sent when home is set and when asked for
             "EXTENDED_SYS_STATE": 2.0,
             "ODOMETRY": 0.0,
         }
@@ -96,6 +120,7 @@ class LinkCounters:
     ignored: int = 0  # known messages the flight controller has no use for
     setpoints: int = 0
     commands: int = 0
+    params_refused: int = 0  # PARAM_SET values refused (non-finite, out of limits, unknown choice)
 
 
 class SimFlightController:
@@ -141,6 +166,23 @@ class SimFlightController:
         self._interval_ns = {k: (int(1e9 / v) if v > 0 else 0) for k, v in cfg.rates_hz.items()}
         self._requested: set[str] = set()
         self.events: list[tuple[int, str]] = []  # (stamp, text): mode changes, failsafes
+        self.param = ParamTable(
+            px4_specs(
+                cfg.offboard_loss_timeout_s,
+                float(cfg.offboard_loss_action),
+                cfg.max_xy_speed_mps,
+                cfg.low_battery_fraction,
+                cfg.takeoff_altitude_m,
+            )
+        )
+        self.home_enu: np.ndarray | None = None  # set at the first update and at each arming
+        self._pos_enu: np.ndarray | None = None  # the vehicle's position at the last update
+        self._takeoff_z: float | None = None  # climbing (in hold) to this world altitude
+        self._yaw = 0.0  # the vehicle's yaw at the last update (ENU, rad)
+        self._battery_warned = False
+        # (stamp, component, severity, text) of STATUSTEXT heard from others on the link
+        self.pilot_texts: deque[tuple[int, int, int, str]] = deque(maxlen=256)
+        self._chunks: dict[tuple[int, int, int], list[str]] = {}  # (system, component, id) -> texts so far
 
     # ------------------------------------------------------------------------- receiving
     def receive(self, data: bytes, now_ns: int) -> None:
@@ -189,6 +231,83 @@ class SimFlightController:
             self.counters.ignored += 1
             return
         self._send(self.mav.timesync_encode(max(0, int(now_ns) - self.boot_ns), int(msg.ts1)))
+
+    # -- the parameter protocol: every answer is a PARAM_VALUE (REAL32) with count and index
+    def _param_value(self, index: int) -> None:
+        spec = self.param.specs[index]
+        self._send(
+            self.mav.param_value_encode(
+                spec.name.encode(),
+                self.param[spec.name],
+                mavlink.MAV_PARAM_TYPE_REAL32,
+                len(self.param),
+                index,
+            )
+        )
+
+    def _on_param_request_list(self, msg, now_ns: int) -> None:
+        if not self._for_us(msg):
+            self.counters.ignored += 1
+            return
+        for index in range(len(self.param)):
+            self._param_value(index)
+
+    def _on_param_request_read(self, msg, now_ns: int) -> None:
+        """By index when param_index >= 0, else by name; an unknown one is not answered (as PX4)."""
+        index = int(msg.param_index)
+        index = (index if self.param.name(index) else None) if index >= 0 else self.param.index(msg.param_id)
+        if not self._for_us(msg) or index is None:
+            self.counters.ignored += 1
+            return
+        self._param_value(index)
+
+    def _on_param_set(self, msg, now_ns: int) -> None:
+        """Set and echo the value; a refused one is answered with the value kept, and a STATUSTEXT."""
+        index = self.param.index(msg.param_id)
+        if not self._for_us(msg) or index is None:
+            self.counters.ignored += 1
+            return
+        name, value = msg.param_id, float(msg.param_value)
+        why = (
+            f"type {msg.param_type}, expected REAL32"
+            if msg.param_type != mavlink.MAV_PARAM_TYPE_REAL32
+            else self.param.set(name, value)
+        )
+        if why:
+            self.counters.params_refused += 1
+            self._event(now_ns, f"{name} refused: {why}", mavlink.MAV_SEVERITY_WARNING)
+        self._param_value(index)
+
+    def _on_mission_request_list(self, msg, now_ns: int) -> None:
+        """No stored mission, fence or rally points: the companion flies the mission."""
+        if not self._for_us(msg):
+            self.counters.ignored += 1
+            return
+        self._send(
+            self.mav.mission_count_encode(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, int(msg.mission_type)
+            )
+        )
+
+    def _on_statustext(self, msg, now_ns: int) -> None:
+        """Texts from others on the link (the companion's flight manager), long ones reassembled from
+        their chunks (a chunk with fewer than 50 characters is the last)."""
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        text = str(msg.text)
+        if int(msg.id) == 0:
+            self.pilot_texts.append((now_ns, src[1], int(msg.severity), text))
+            return
+        key = (*src, int(msg.id))
+        parts = self._chunks.setdefault(key, [])
+        if int(msg.chunk_seq) != len(parts):  # a lost or repeated chunk: drop what was gathered
+            self._chunks.pop(key)
+            self.counters.ignored += 1
+            return
+        parts.append(text)
+        if len(text) < TEXT_LEN:
+            self.pilot_texts.append((now_ns, src[1], int(msg.severity), "".join(self._chunks.pop(key))))
+        while len(self._chunks) > 8:  # senders that never finish do not grow the table
+            self._chunks.pop(next(iter(self._chunks)))
 
     def _on_set_attitude_target(self, msg, now_ns: int) -> None:
         if not self._for_us(msg):
@@ -240,6 +359,8 @@ class SimFlightController:
                 result = DENIED if name is None else self._set_mode(name, now_ns)
         elif cmd == mavlink.MAV_CMD_NAV_LAND:
             result = self._set_mode("land", now_ns)
+        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            result = self._takeoff(now_ns, p[6], relative=_relative_frame(msg))
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(p[0]), p[1])
         elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
@@ -262,17 +383,46 @@ class SimFlightController:
     def _arm(self, now_ns: int) -> int:
         if self.armed:
             return ACK
-        if self.battery.remaining < self.config.low_battery_fraction:
+        if self.battery.remaining < self.param["BAT_LOW_THR"]:
+            self._event(now_ns, "Arming denied: battery low", mavlink.MAV_SEVERITY_CRITICAL)
             return DENIED
         if self.mode == "land":
+            self._event(now_ns, "Arming denied: landing", mavlink.MAV_SEVERITY_CRITICAL)
             return DENIED
         if self.mode == "offboard" and not self._setpoints_streaming(now_ns):
+            self._event(now_ns, "Arming denied: no offboard setpoints", mavlink.MAV_SEVERITY_CRITICAL)
             return DENIED
         self.armed = True
         self.has_flown = False
         self._armed_ns = now_ns
         self._landed_since_ns = None
         self._event(now_ns, "armed")
+        if self._pos_enu is not None:
+            self._set_home(self._pos_enu)  # as PX4: home is where it arms
+        return ACK
+
+    def _takeoff(self, now_ns: int, alt_p7: float, relative: bool) -> int:
+        """Climb (in hold) to the command's altitude: above sea level in a COMMAND_LONG (PX4's use of
+        param7), above home in a COMMAND_INT with a relative frame; NaN means MIS_TAKEOFF_ALT."""
+        if not self.armed:
+            self._event(now_ns, "Takeoff denied: disarmed", mavlink.MAV_SEVERITY_CRITICAL)
+            return DENIED
+        if self.home_enu is None or self._pos_enu is None:
+            return TEMP_REJECTED
+        home_z = float(self.home_enu[2])
+        if not math.isfinite(alt_p7):
+            z = home_z + self.param["MIS_TAKEOFF_ALT"]
+        else:
+            z = home_z + alt_p7 if relative else alt_p7 - self.config.origin_alt_m
+        if not math.isfinite(z) or not home_z + 0.5 <= z <= home_z + 80.0:
+            self._event(now_ns, "Takeoff denied: altitude", mavlink.MAV_SEVERITY_CRITICAL)
+            return DENIED
+        self._set_mode("hold", now_ns)
+        pos = self._pos_enu
+        self._hold_xyz = np.array([pos[0], pos[1], z])
+        self._hold_yaw = self._yaw
+        self._takeoff_z = z
+        self._event(now_ns, f"Takeoff to {z - home_z:.1f} m")
         return ACK
 
     def _disarm(self, now_ns: int, force: bool = False, why: str = "disarmed") -> int:
@@ -288,9 +438,11 @@ class SimFlightController:
     def _set_mode(self, name: str, now_ns: int) -> int:
         if name == "offboard" and not self._setpoints_streaming(now_ns):
             return DENIED
+        self._takeoff_z = None  # a mode request (hold too) ends a takeoff where the vehicle is
+        if name != self.mode or name == "hold":
+            self._hold_xyz = None  # re-captured at the next update
         if name != self.mode:
             self.mode = name
-            self._hold_xyz = None  # re-captured at the next update
             self._event(now_ns, f"mode {name}")
         if name != "hold":
             self.failsafe = False
@@ -310,6 +462,8 @@ class SimFlightController:
         return ACK
 
     def _request_message(self, msg_id: int, now_ns: int) -> int:
+        if msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION and self.home_enu is None:
+            return TEMP_REJECTED  # not booted yet: the first update sets home
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = (
                 mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
@@ -336,29 +490,55 @@ class SimFlightController:
 
     _quad_on_ground = True
 
-    def _event(self, now_ns: int, text: str) -> None:
+    def _event(self, now_ns: int, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """Kept in `events` and told to the pilot as STATUSTEXT (one chunk: the texts here are short)."""
         self.events.append((now_ns, text))
+        self._send(self.mav.statustext_encode(severity, text[:TEXT_LEN].encode()))
+
+    def _set_home(self, pos_enu: np.ndarray) -> None:
+        self.home_enu = np.array(pos_enu, dtype=float)
+        self._requested.add("HOME_POSITION")  # sent with the next telemetry, as PX4 does on a change
+
+    def geodetic(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """World ENU (m) to WGS-84 latitude, longitude (degrees) and altitude above sea level (m); the
+        origin's altitude counts as its ellipsoidal height (the geoid's offset is left out)."""
+        c = self.config
+        lat, lon, alt = pymap3d.enu2geodetic(x, y, z, c.origin_lat_deg, c.origin_lon_deg, c.origin_alt_m)
+        return float(lat), float(lon), float(alt)
 
     def update(self, now_ns: int, quad: Quadrotor) -> None:
         """Mode logic and failsafes; sets the thrust and rates the rate loop holds until the next call."""
         cfg = self.config
         self._quad_on_ground = quad.on_ground
+        self._pos_enu = np.array([quad.px, quad.py, quad.pz])
+        self._yaw = float(frames.euler_from_quat([quad.qw, quad.qx, quad.qy, quad.qz])[2])
+        if self.home_enu is None:
+            self._set_home(self._pos_enu)
         if self.armed and not quad.on_ground:
             self.has_flown = True
-        # offboard loss: hover, then land
+        if not self._battery_warned and self.battery.remaining < self.param["BAT_LOW_THR"]:
+            self._battery_warned = True
+            self._event(
+                now_ns, f"Low battery: {self.battery.remaining:.0%} remaining", mavlink.MAV_SEVERITY_WARNING
+            )
+        # offboard loss: hover, then land (or land at once)
         if self.mode == "offboard" and (
             self._last_setpoint_ns is None
-            or now_ns - self._last_setpoint_ns > cfg.offboard_loss_timeout_s * 1e9
+            or now_ns - self._last_setpoint_ns > self.param["COM_OF_LOSS_T"] * 1e9
         ):
-            self.mode = "hold"
             self.failsafe = True
             self._failsafe_ns = now_ns
             self._hold_xyz = None
-            self._event(now_ns, "failsafe: offboard setpoints lost, hold")
+            if self.param["COM_OBL_RC_ACT"] == OBL_LAND:
+                self.mode = "land"
+                self._event(now_ns, "failsafe: offboard setpoints lost, land", mavlink.MAV_SEVERITY_CRITICAL)
+            else:
+                self.mode = "hold"
+                self._event(now_ns, "failsafe: offboard setpoints lost, hold", mavlink.MAV_SEVERITY_CRITICAL)
         if self.failsafe and self.mode == "hold" and now_ns - self._failsafe_ns > cfg.failsafe_hover_s * 1e9:
             self.mode = "land"
             self._hold_xyz = None
-            self._event(now_ns, "failsafe: land")
+            self._event(now_ns, "failsafe: land", mavlink.MAV_SEVERITY_CRITICAL)
         # landing detection and auto-disarm
         if self.armed:
             if quad.on_ground and (self.has_flown or self.mode == "land"):
@@ -385,10 +565,19 @@ class SimFlightController:
                 self.rates_sp_flu = self._sp_rates_flu
             else:
                 self.rates_sp_flu = self._attitude_rates(quad, self._sp_q_enu_flu)
-        elif quad.on_ground and self.mode in ("hold", "land") and not self.has_flown:
+        elif (
+            quad.on_ground
+            and self.mode in ("hold", "land")
+            and not self.has_flown
+            and self._takeoff_z is None
+        ):
             self.thrust_n, self.rates_sp_flu = 0.0, (0.0, 0.0, 0.0)  # armed on the ground: idle
         else:
-            self._position_control(quad, descend=self.mode == "land")
+            climbing = self._takeoff_z is not None and self.mode == "hold"
+            self._position_control(quad, descend=self.mode == "land", climb=climbing)
+            if climbing and abs(quad.pz - self._takeoff_z) < 0.1 and abs(quad.vz) < 0.2:
+                self._takeoff_z = None
+                self._event(now_ns, "Takeoff complete")
 
     def _attitude_rates(self, quad: Quadrotor, q_des: np.ndarray) -> tuple[float, float, float]:
         """Body rates (FLU) that turn the attitude towards `q_des` (proportional on the rotation error)."""
@@ -399,7 +588,7 @@ class SimFlightController:
         k = self.config.attitude_gain
         return (2 * k * q_err[1], 2 * k * q_err[2], 2 * k * q_err[3])
 
-    def _position_control(self, quad: Quadrotor, descend: bool) -> None:
+    def _position_control(self, quad: Quadrotor, descend: bool, climb: bool = False) -> None:
         cfg, p = self.config, self.params
         pos = np.array([quad.px, quad.py, quad.pz])
         vel = np.array([quad.vx, quad.vy, quad.vz])
@@ -407,6 +596,14 @@ class SimFlightController:
             self._hold_xyz = pos.copy()
             self._hold_yaw = float(frames.euler_from_quat([quad.qw, quad.qx, quad.qy, quad.qz])[2])
         err = self._hold_xyz - pos
+        # the position error asks for a velocity of (pos_gain / vel_gain) * err: limit it to MPC_XY_VEL_MAX
+        # across and, in a takeoff, to the climb speed
+        k = cfg.hold_pos_gain / cfg.hold_vel_gain
+        v_max = self.param["MPC_XY_VEL_MAX"]
+        if k * math.hypot(err[0], err[1]) > v_max:
+            err[:2] *= v_max / (k * math.hypot(err[0], err[1]))
+        if climb and k * abs(err[2]) > cfg.takeoff_speed_mps:
+            err[2] = math.copysign(cfg.takeoff_speed_mps / k, err[2])
         acc = cfg.hold_pos_gain * err - cfg.hold_vel_gain * vel
         if descend:
             acc[2] = cfg.hold_vel_gain * (-cfg.land_speed_mps - vel[2])
@@ -538,8 +735,42 @@ class SimFlightController:
             n, e, d = frames.enu_to_ned_xyz(quad.px, quad.py, quad.pz)
             vn, ve, vd = frames.enu_to_ned_xyz(quad.vx, quad.vy, quad.vz)
             self._send(mav.local_position_ned_encode(boot_ms, n, e, d, vn, ve, vd))
+        if self._due("GLOBAL_POSITION_INT", now_ns):
+            lat, lon, alt = self.geodetic(quad.px, quad.py, quad.pz)
+            home_z = quad.pz if self.home_enu is None else float(self.home_enu[2])
+            vn, ve, vd = frames.enu_to_ned_xyz(quad.vx, quad.vy, quad.vz)
+            yaw_ned = float(frames.attitude_euler_ned_wxyz(qw, qx, qy, qz)[2])
+            self._send(
+                mav.global_position_int_encode(
+                    boot_ms,
+                    int(round(lat * 1e7)),
+                    int(round(lon * 1e7)),
+                    int(round(alt * 1000)),
+                    int(round((quad.pz - home_z) * 1000)),
+                    *(_int16(v * 100) for v in (vn, ve, vd)),
+                    int(round(math.degrees(yaw_ned) * 100)) % 36000,
+                )
+            )
+        if self._due("HOME_POSITION", now_ns) and self.home_enu is not None:
+            h = self.home_enu
+            lat, lon, alt = self.geodetic(*h)
+            self._send(
+                mav.home_position_encode(
+                    int(round(lat * 1e7)),
+                    int(round(lon * 1e7)),
+                    int(round(alt * 1000)),
+                    *frames.enu_to_ned_xyz(*h),
+                    [1.0, 0.0, 0.0, 0.0],
+                    0.0,
+                    0.0,
+                    0.0,
+                    (now_ns - self.boot_ns) // 1000,
+                )
+            )
         if self._due("EXTENDED_SYS_STATE", now_ns):
-            if quad.on_ground:
+            if self._takeoff_z is not None and self.armed:
+                landed = mavlink.MAV_LANDED_STATE_TAKEOFF
+            elif quad.on_ground:
                 landed = mavlink.MAV_LANDED_STATE_ON_GROUND
             elif self.mode == "land":
                 landed = mavlink.MAV_LANDED_STATE_LANDING
@@ -578,6 +809,18 @@ class SimFlightController:
         data = b"".join(self._out)
         self._out.clear()
         return data
+
+
+def _int16(value: float) -> int:
+    return int(min(32767, max(-32768, round(value))))
+
+
+def _relative_frame(msg) -> bool:
+    """A COMMAND_INT whose altitude is above home (a COMMAND_LONG has no frame)."""
+    return getattr(msg, "frame", None) in (
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    )
 
 
 def _message_name(msg_id: int) -> str | None:
