@@ -170,6 +170,19 @@ class AutopilotRequest:
 
 
 @dataclass(frozen=True, slots=True)
+class PilotText:
+    """A line for the pilot's console on the ground station (MAVLink STATUSTEXT through the autopilot)."""
+
+    stamp_ns: int
+    text: str
+    severity: str = "info"  # RFC 5424's names, as MAV_SEVERITY: see SEVERITIES
+
+
+# most to least severe; MAV_SEVERITY numbers them 0..7 in this order
+SEVERITIES = ("emergency", "alert", "critical", "error", "warning", "notice", "info", "debug")
+
+
+@dataclass(frozen=True, slots=True)
 class Attitude:
     """The flight controller's attitude estimate, converted to the world / body (FLU) frames."""
 

@@ -2,7 +2,8 @@
 
 Streams the controller's setpoints as SET_ATTITUDE_TARGET, sends the companion heartbeat at 1 Hz,
 runs the arm-and-offboard sequence on request (setpoints pre-streamed, each command retried until
-acknowledged), forwards the FC's IMU, attitude and state, and reports a silent link.
+acknowledged), forwards the FC's IMU, attitude and state, reports a silent link, and passes the
+flight manager's lines for the pilot on as STATUSTEXT (which the FC shows the ground station).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from actors.messages import (
     FlightControllerState,
     ImuSample,
     Odometry,
+    PilotText,
     RateThrustSetpoint,
 )
 from runtime import Actor, Input, Output, s_to_ns
@@ -43,6 +45,7 @@ class AutopilotLink(Actor):
     setpoint = Input(RateThrustSetpoint, "from the trajectory controller")
     request = Input(AutopilotRequest, "arm_offboard, land, hold, disarm")
     odometry = Input(Odometry, "our estimate, forwarded as external vision when enabled")
+    pilot_text = Input(PilotText, "lines for the pilot's console, sent as STATUSTEXT")
     state = Output(FlightControllerState)
     imu = Output(ImuSample)
     attitude = Output(Attitude)
@@ -132,6 +135,9 @@ class AutopilotLink(Actor):
         if now - self._last_odom_ns >= s_to_ns(1.0 / self.config.odometry_to_fc_hz):
             self._last_odom_ns = now
             self.link.write(self.proto.odometry(odom, now))
+
+    async def on_pilot_text(self, msg: PilotText) -> None:
+        self.link.write(self.proto.status_text(msg))
 
     async def on_request(self, req: AutopilotRequest) -> None:
         sequences = {

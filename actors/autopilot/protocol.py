@@ -14,9 +14,18 @@ import numpy as np
 from actors import frames
 from actors.autopilot import px4
 from actors.autopilot.codec import MavlinkCodec
-from actors.messages import Attitude, FlightControllerState, ImuSample, Odometry, RateThrustSetpoint
+from actors.messages import (
+    SEVERITIES,
+    Attitude,
+    FlightControllerState,
+    ImuSample,
+    Odometry,
+    PilotText,
+    RateThrustSetpoint,
+)
 
 MAV_RESULT_ACCEPTED = 0
+STATUSTEXT_LEN = 50  # characters (UTF-8 bytes) in one STATUSTEXT
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,7 @@ class CompanionProtocol:
         self.codec = MavlinkCodec(config.system_id, config.component_id)
         self.fc = FcView()
         self.boot_ns: int | None = None
+        self._text_id = 0  # the last long STATUSTEXT's id (1..65535; 0 marks a single chunk)
 
     # -- building -------------------------------------------------------------------------
     def _ms(self, now_ns: int) -> int:
@@ -106,6 +116,26 @@ class CompanionProtocol:
 
     def arm(self, arm: bool = True) -> bytes:
         return self.command(px4.CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
+
+    def status_text(self, msg: PilotText) -> bytes:
+        """STATUSTEXT for the pilot's console, with MAV_SEVERITY numbered as RFC 5424. A text longer
+        than one message goes in chunks of 50 bytes under one id; a chunk with a NUL (a short one, or
+        an empty one after a text of whole chunks) is the last."""
+        if msg.severity not in SEVERITIES:
+            raise ValueError(f"pilot text severity {msg.severity!r}: expected one of {SEVERITIES}")
+        severity = SEVERITIES.index(msg.severity)
+        data = msg.text.encode("utf-8", "replace")
+        mav = self.codec.mav
+        if len(data) <= STATUSTEXT_LEN:
+            return self.codec.encode(mav.statustext_encode(severity, data))
+        self._text_id = self._text_id % 0xFFFF + 1
+        chunks = [data[i : i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)][:255]
+        if len(chunks[-1]) == STATUSTEXT_LEN:
+            chunks.append(b"")
+        return b"".join(
+            self.codec.encode(mav.statustext_encode(severity, c, self._text_id, k))
+            for k, c in enumerate(chunks)
+        )
 
     def odometry(self, odom: Odometry, now_ns: int) -> bytes:
         """Our estimate as external vision for PX4 (MAV_FRAME_LOCAL_NED=1, body FRD=12)."""

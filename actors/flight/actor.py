@@ -3,6 +3,9 @@
 It is the only source of trajectories for the controller (the planner's pass through it in the
 mission) and the only sender of requests to the autopilot link. Operator commands arrive on
 `command` (validated by the telemetry actor); failsafes from the supervisor through `failsafe()`.
+Each event also goes to the pilot's console (`pilot_text`, STATUSTEXT through the autopilot link),
+with a severity by what it means: a failsafe is critical, a return forced by the battery or the
+geofence a warning, an operator's return a notice.
 """
 
 from __future__ import annotations
@@ -10,7 +13,15 @@ from __future__ import annotations
 import numpy as np
 
 from actors.flight.manager import AIRBORNE, FlightManager, ManagerConfig, hover
-from actors.messages import AutopilotRequest, Command, Event, FlightControllerState, Odometry, Trajectory
+from actors.messages import (
+    AutopilotRequest,
+    Command,
+    Event,
+    FlightControllerState,
+    Odometry,
+    PilotText,
+    Trajectory,
+)
 from runtime import Actor, Input, Output, s_to_ns
 
 
@@ -22,6 +33,7 @@ class FlightManagerActor(Actor):
     trajectory = Output(Trajectory, "to the controller")
     request = Output(AutopilotRequest, "to the autopilot link")
     events = Output(Event)
+    pilot_text = Output(PilotText, "the events again, for the pilot's console on the ground station")
 
     def __init__(
         self,
@@ -66,14 +78,17 @@ class FlightManagerActor(Actor):
         """Disarmed before takeoff or after landing: a stop request then disarms rather than lands."""
         return self.fm.phase in ("preflight", "landed") and not (self.fc is not None and self.fc.armed)
 
-    async def _say(self, kind: str, text: str, level: str = "info") -> None:
-        await self.events.send(Event(self.clock.now_ns(), self.name, kind, text, level))
+    async def _say(self, kind: str, text: str, level: str = "info", severity: str | None = None) -> None:
+        """An event; the pilot's severity is the event's level ("info", "warning", "error") unless given."""
+        now = self.clock.now_ns()
+        await self.events.send(Event(now, self.name, kind, text, level))
+        await self.pilot_text.send(PilotText(now, text, severity or level))
 
-    async def _enter(self, phase: str, why: str) -> None:
+    async def _enter(self, phase: str, why: str, severity: str = "info") -> None:
         self.fm.phase = phase
         self._phase_since_ns = self.clock.now_ns()
         self.phases.append((self._phase_since_ns, phase))
-        await self._say("phase", f"{phase}: {why}")
+        await self._say("phase", f"{phase}: {why}", severity=severity)
 
     async def _fly(self, traj: Trajectory) -> None:
         self._current = traj
@@ -106,8 +121,8 @@ class FlightManagerActor(Actor):
         if self._pending_failsafe and phase in AIRBORNE + ("arming",):
             reason, self._pending_failsafe = self._pending_failsafe, None
             fm.failsafe_reason = reason
-            await self._enter("failsafe", reason)
-            await self._say("failsafe", f"hover, then land: {reason}", "error")
+            await self._enter("failsafe", reason, "critical")
+            await self._say("failsafe", f"hover, then land: {reason}", "error", "critical")
             if pos is not None:
                 await self._fly(hover(pos, now, fm.yaw_rad))
             await self._ask("hold")
@@ -159,7 +174,7 @@ class FlightManagerActor(Actor):
         elif phase == "failsafe":
             if self._elapsed_s() >= fm.config.failsafe_hold_s:
                 await self._ask("land")
-                await self._enter("landing", f"failsafe ({fm.failsafe_reason})")
+                await self._enter("landing", f"failsafe ({fm.failsafe_reason})", "warning")
         elif phase == "landing":
             if self.fc is not None and not self.fc.armed:
                 await self._enter("landed", "disarmed on the ground")
@@ -177,15 +192,17 @@ class FlightManagerActor(Actor):
             and np.isfinite(self.fc.battery_remaining)
             and self.fc.battery_remaining < c.min_battery_fraction
         ):
-            await self._start_return(pos, now, f"battery at {self.fc.battery_remaining:.0%}")
+            await self._start_return(pos, now, f"battery at {self.fc.battery_remaining:.0%}", "warning")
         elif fm.outside_geofence(pos):
-            await self._start_return(pos, now, f"outside the geofence at {np.round(pos, 2).tolist()}")
+            await self._start_return(
+                pos, now, f"outside the geofence at {np.round(pos, 2).tolist()}", "warning"
+            )
         elif fm.last_planner_ns is not None and now - fm.last_planner_ns > s_to_ns(c.planner_timeout_s):
             self.failsafe(f"no trajectory from the planner for {c.planner_timeout_s:.1f} s")
 
-    async def _start_return(self, pos: np.ndarray, now: int, why: str) -> None:
+    async def _start_return(self, pos: np.ndarray, now: int, why: str, severity: str = "info") -> None:
         await self._fly(self.fm.return_trajectory(pos, now))
-        await self._enter("return", why)
+        await self._enter("return", why, severity)
 
     async def _on_command(self, cmd: Command, pos: np.ndarray | None, now: int) -> None:
         fm = self.fm
@@ -208,7 +225,7 @@ class FlightManagerActor(Actor):
                 fm.last_planner_ns = now
                 await self._enter(back, f"resumed by operator ({cmd.source})")
         elif cmd.action == "return" and airborne and pos is not None:
-            await self._start_return(pos, now, f"operator ({cmd.source})")
+            await self._start_return(pos, now, f"operator ({cmd.source})", "notice")
         elif cmd.action == "land" and (airborne or fm.phase == "failsafe"):
             if pos is not None:
                 await self._fly(hover(pos, now, fm.yaw_rad))

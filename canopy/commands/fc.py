@@ -4,6 +4,10 @@
     canopy fc --udp-out 127.0.0.1:14540        # send there, like PX4 SITL (MAVSDK udpin://, QGC)
     canopy fc --pty                            # print a pseudo-terminal path to open as a serial port
 
+QGroundControl connects to it as to PX4 (`--udp-out 127.0.0.1:14550`, QGC's default port): it shows
+the vehicle on the map at `--origin`, reads and sets the parameters, arms, takes off, lands and shows
+the flight controller's STATUSTEXT messages.
+
 Stops cleanly on Ctrl-C (or SIGTERM, or after --duration-s) and prints the flight's summary.
 """
 
@@ -35,10 +39,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="run seed (sensor noise)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)")
-    p.add_argument("--offboard-loss-timeout-s", type=float, default=1.0, help="offboard failsafe timeout")
+    p.add_argument(
+        "--offboard-loss-timeout-s",
+        type=float,
+        default=1.0,
+        help="offboard failsafe timeout (s): COM_OF_LOSS_T at boot",
+    )
     p.add_argument("--odometry-hz", type=float, default=0.0, help="also stream ODOMETRY (331) at this rate")
     p.add_argument("--radius-m", type=float, default=0.25, help="vehicle radius for the collision check")
     p.add_argument("--start", metavar="X,Y,Z", default="0,0,0", help="start position in the world (m)")
+    p.add_argument(
+        "--origin",
+        metavar="LAT,LON,ALT",
+        default=None,
+        help="the world's (0, 0, 0) on WGS-84: degrees, degrees, metres above sea level "
+        "(default 38.5382,-121.7617,16: an orchard near Davis, California)",
+    )
     p.set_defaults(func=main)
 
 
@@ -48,6 +64,19 @@ def _xyz(text: str) -> tuple[float, float, float]:
     except ValueError:
         raise UsageError(f"--start: expected X,Y,Z in metres, got {text!r}") from None
     return x, y, z
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--origin: expected LAT,LON,ALT (degrees, degrees, metres), got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -500 <= alt <= 9000):
+        raise UsageError(
+            f"--origin: latitude must be within -90..90, longitude -180..180 and the altitude "
+            f"-500..9000 m, got {text!r}"
+        )
+    return lat, lon, alt
 
 
 def main(args: argparse.Namespace) -> int:
@@ -60,9 +89,12 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if args.duration_s is not None and args.duration_s <= 0:
         raise UsageError(f"--duration-s must be positive, got {args.duration_s}")
-    if args.offboard_loss_timeout_s <= 0:
-        raise UsageError(f"--offboard-loss-timeout-s must be positive, got {args.offboard_loss_timeout_s}")
+    if not 0 < args.offboard_loss_timeout_s <= 60:  # PX4's limits for COM_OF_LOSS_T
+        raise UsageError(
+            f"--offboard-loss-timeout-s must be within 0..60 s, got {args.offboard_loss_timeout_s}"
+        )
     start = _xyz(args.start)
+    origin = None if args.origin is None else _origin(args.origin)
     orchard = None
     if args.orchard is not None:
         from sim.orchard import Orchard
@@ -71,14 +103,14 @@ def main(args: argparse.Namespace) -> int:
             orchard = Orchard.load_npz(args.orchard)
         except (FileNotFoundError, ValueError) as exc:
             raise UsageError(str(exc)) from None
-    summary = asyncio.run(_serve(args, local, remote, start, orchard))
+    summary = asyncio.run(_serve(args, local, remote, start, orchard, origin))
     print(json.dumps(summary, indent=2))
     if summary["collided"]:
         raise JobFailed(f"the vehicle collided ({summary['verdict']})")
     return 0
 
 
-async def _serve(args, local, remote, start, orchard) -> dict:
+async def _serve(args, local, remote, start, orchard, origin) -> dict:
     import dataclasses
 
     from runtime import Graph, WallClock
@@ -98,6 +130,10 @@ async def _serve(args, local, remote, start, orchard) -> dict:
         where = f"udp {host}:{port}" + (f" -> {remote[0]}:{remote[1]}" if remote else "")
     fc_config = FcConfig(offboard_loss_timeout_s=args.offboard_loss_timeout_s)
     fc_config = dataclasses.replace(fc_config, rates_hz={**fc_config.rates_hz, "ODOMETRY": args.odometry_hz})
+    if origin is not None:
+        fc_config = dataclasses.replace(
+            fc_config, origin_lat_deg=origin[0], origin_lon_deg=origin[1], origin_alt_m=origin[2]
+        )
     world_config = WorldConfig(start_position_m=start, ground_z_m=start[2], vehicle_radius_m=args.radius_m)
     graph = Graph("fc")
     world = graph.add(World("world", link, orchard, world_config, fc_config=fc_config))
