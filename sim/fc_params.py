@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -56,12 +58,13 @@ def px4_specs(
 
 
 class ParamTable:
-    """Values by name, in a fixed order (the protocol's param_index)."""
+    """Values by name, in a fixed order (the protocol's param_index), kept as the 32-bit floats the
+    protocol carries, so what the simulator uses is what a ground station reads."""
 
     def __init__(self, specs: tuple[ParamSpec, ...]) -> None:
         self.specs = specs
         self._index = {s.name: i for i, s in enumerate(specs)}
-        self._values = [float(s.default) for s in specs]
+        self._values = [_real32(s.default) for s in specs]
         for s in specs:
             if len(s.name) > 16:
                 raise ValueError(f"parameter {s.name!r}: MAVLink names have at most 16 characters")
@@ -96,5 +99,9 @@ class ParamTable:
         """Set `name` to `value` unless refused; returns why it was refused ("" when set)."""
         why = self.check(name, value)
         if not why:
-            self._values[self._index[name]] = float(value)
+            self._values[self._index[name]] = _real32(value)
         return why
+
+
+def _real32(value: float) -> float:
+    return float(np.float32(value))

@@ -349,22 +349,22 @@ class SimFlightController:
             result = (
                 self._arm(now_ns)
                 if p[0] >= 0.5
-                else self._disarm(now_ns, force=int(p[1]) == FORCE_DISARM_MAGIC)
+                else self._disarm(now_ns, force=_int(p[1]) == FORCE_DISARM_MAGIC)
             )
         elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            if not _int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 result = UNSUPPORTED
             else:
-                name = px4_modes.mode_name(int(p[1]), int(p[2]))
+                name = px4_modes.mode_name(_int(p[1]), _int(p[2]))
                 result = DENIED if name is None else self._set_mode(name, now_ns)
         elif cmd == mavlink.MAV_CMD_NAV_LAND:
             result = self._set_mode("land", now_ns)
         elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
             result = self._takeoff(now_ns, p[6], relative=_relative_frame(msg))
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_interval(int(p[0]), p[1])
+            result = self._set_interval(_int(p[0]), p[1])
         elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            result = self._request_message(int(p[0]), now_ns)
+            result = self._request_message(_int(p[0]), now_ns)
         elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             result = self._request_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now_ns)
         self._send(
@@ -452,6 +452,8 @@ class SimFlightController:
         name = _message_name(msg_id)
         if name not in self._interval_ns:
             return UNSUPPORTED
+        if not math.isfinite(interval_us):
+            return DENIED
         if interval_us == -1:
             self._interval_ns[name] = 0
         elif interval_us > 0:
@@ -809,6 +811,11 @@ class SimFlightController:
         data = b"".join(self._out)
         self._out.clear()
         return data
+
+
+def _int(value: float) -> int:
+    """A command's float parameter as the integer it carries; 0 for NaN, infinities and the absurd."""
+    return int(value) if math.isfinite(value) and abs(value) < 2**31 else 0
 
 
 def _int16(value: float) -> int:
