@@ -438,9 +438,9 @@ class SimFlightController:
     def _set_mode(self, name: str, now_ns: int) -> int:
         if name == "offboard" and not self._setpoints_streaming(now_ns):
             return DENIED
-        self._takeoff_z = None  # a mode request (hold too) ends a takeoff where the vehicle is
-        if name != self.mode or name == "hold":
-            self._hold_xyz = None  # re-captured at the next update
+        if name != self.mode or self._takeoff_z is not None:
+            self._hold_xyz = None  # re-captured at the next update: a mode request (hold too) ends a takeoff
+        self._takeoff_z = None
         if name != self.mode:
             self.mode = name
             self._event(now_ns, f"mode {name}")
