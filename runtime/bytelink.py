@@ -4,6 +4,13 @@ Every link offers `await read() -> bytes` (at least one byte, or b"" once closed
 (whatever has arrived, possibly b""), `write(data)` (never blocks: a full link drops the bytes and
 counts them, as a saturated serial line would) and `close()`.
 
+A reader that parses frames reads `Chunk`s instead (`read_chunks()`, `read_chunks_nowait()`): on a
+stream link (memory, pty, serial) one chunk of whatever arrived, continuing the stream; on UDP one
+chunk per datagram, whole and with its sender, so a parser can start each datagram afresh. The UDP
+link never picks its peer from what arrives: the reader, which knows a valid frame from garbage,
+offers a sender with `offer_peer(addr)`, and the link's peer policy decides ("first": locked to the
+first sender offered, datagrams from others dropped; "latest": follows the latest one offered).
+
 `MemoryLink` endpoints come in pairs and park their readers on the runtime clock, so a flight over
 them is deterministic under `SimClock`. The other links wait on file descriptors or sockets through
 the asyncio loop: they are for real-time runs on the `WallClock`.
@@ -28,6 +35,19 @@ class LinkStats:
     bytes_in: int = 0
     bytes_out: int = 0
     bytes_dropped: int = 0  # written while the link was full, closed or had no peer
+    datagrams_refused: int = 0  # from a sender other than the locked peer (UDP, peer policy "first")
+
+
+@dataclass(frozen=True, slots=True)
+class Chunk:
+    """Bytes as they arrived: a whole datagram with its sender, or a piece of a byte stream."""
+
+    data: bytes
+    sender: Any = None  # the datagram's source address; None on a stream link
+    whole: bool = False  # a whole datagram: nothing before or after it belongs to its frames
+
+
+PEER_POLICIES = ("first", "latest")
 
 
 class ByteLink(abc.ABC):
@@ -39,27 +59,46 @@ class ByteLink(abc.ABC):
         self.capacity_bytes = int(capacity_bytes)
         self.stats = LinkStats()
         self.closed = False
-        self._rx: deque[bytes] = deque()
+        self._rx: deque[Chunk] = deque()
         self._rx_len = 0
         self._waiter: Any = None
 
     # -- reading --------------------------------------------------------------------------
     def read_nowait(self) -> bytes:
+        """Whatever has arrived as one byte string (datagram boundaries are lost)."""
+        return b"".join(c.data for c in self.read_chunks_nowait())
+
+    def read_chunks_nowait(self) -> list[Chunk]:
+        """Whatever has arrived: one stream chunk on a stream link, one chunk per datagram on UDP."""
         if not self._rx:
-            return b""
-        data = self._rx[0] if len(self._rx) == 1 else b"".join(self._rx)
+            return []
+        chunks = list(self._rx)
         self._rx.clear()
         self._rx_len = 0
-        return data
+        if not chunks[0].whole and len(chunks) > 1:
+            chunks = [Chunk(b"".join(c.data for c in chunks))]
+        return chunks
 
     async def read(self) -> bytes:
+        await self._wait_data()
+        return self.read_nowait()
+
+    async def read_chunks(self) -> list[Chunk]:
+        """At least one chunk, or [] once closed."""
+        await self._wait_data()
+        return self.read_chunks_nowait()
+
+    async def _wait_data(self) -> None:
         while not self._rx and not self.closed:
             self._waiter = self._new_future()
             try:
                 await self._wait(self._waiter)
             finally:
                 self._waiter = None
-        return self.read_nowait()
+
+    def offer_peer(self, sender: Any) -> None:
+        """The reader found a valid frame from `sender`; a link with no choice of peer ignores this."""
+        return None
 
     def _new_future(self) -> Any:
         return asyncio.get_running_loop().create_future()
@@ -71,14 +110,14 @@ class ByteLink(abc.ABC):
         if not fut.done():
             fut.set_result(None)
 
-    def _deliver(self, data: bytes) -> None:
+    def _deliver(self, data: bytes, sender: Any = None, whole: bool = False) -> None:
         """Queue received bytes for the reader (dropping them if the reader has fallen too far behind)."""
         if not data:
             return
         if self._rx_len + len(data) > self.capacity_bytes:
             self.stats.bytes_dropped += len(data)
             return
-        self._rx.append(bytes(data))
+        self._rx.append(Chunk(bytes(data), sender, whole))
         self._rx_len += len(data)
         self.stats.bytes_in += len(data)
         self._notify()
@@ -276,21 +315,24 @@ class _UdpProtocol(asyncio.DatagramProtocol):
         self.link = link
 
     def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self.link.peer = addr[:2]
-        self.link._deliver(data)
+        self.link.received(data, tuple(addr[:2]))
 
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable: keep going
         self.link.errors += 1
 
 
 class UdpLink(ByteLink):
-    """UDP datagrams as a byte stream. Bound to `local`, sending to `remote`, else to the last sender."""
+    """UDP datagrams, each read whole with its sender. Bound to `local`, sending to `remote`, else to
+    the peer that the reader offered (`offer_peer`) as the peer policy allows."""
 
-    def __init__(self, capacity_bytes: int = 1 << 20) -> None:
+    def __init__(self, capacity_bytes: int = 1 << 20, peer_policy: str = "first") -> None:
+        if peer_policy not in PEER_POLICIES:
+            raise ValueError(f"UdpLink: peer policy {peer_policy!r}, expected one of {PEER_POLICIES}")
         super().__init__(capacity_bytes)
         self.transport: asyncio.DatagramTransport | None = None
         self.remote: tuple[str, int] | None = None
         self.peer: tuple[str, int] | None = None
+        self.peer_policy = peer_policy
         self.errors = 0
 
     @classmethod
@@ -299,10 +341,11 @@ class UdpLink(ByteLink):
         local: tuple[str, int] | None = None,
         remote: tuple[str, int] | None = None,
         capacity_bytes: int = 1 << 20,
+        peer_policy: str = "first",
     ) -> UdpLink:
         if local is None and remote is None:
             raise ValueError("UdpLink.open: give a local address to bind, a remote one to send to, or both")
-        link = cls(capacity_bytes)
+        link = cls(capacity_bytes, peer_policy)
         link.remote = remote
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(
@@ -317,6 +360,20 @@ class UdpLink(ByteLink):
     def local_address(self) -> tuple[str, int]:
         assert self.transport is not None
         return tuple(self.transport.get_extra_info("sockname")[:2])
+
+    def received(self, data: bytes, sender: tuple[str, int]) -> None:
+        """A datagram arrived: queued whole with its sender, unless the link is locked to another."""
+        if self.peer_policy == "first" and self.peer is not None and sender != self.peer:
+            self.stats.datagrams_refused += 1
+            return
+        self._deliver(data, sender, whole=True)
+
+    def offer_peer(self, sender: Any) -> None:
+        """Reply to `sender` from now on, if the policy allows: always ("latest") or only as the first
+        ("first", which then refuses every other sender's datagrams)."""
+        if sender is None or (self.peer_policy == "first" and self.peer is not None):
+            return
+        self.peer = tuple(sender)
 
     def write(self, data: bytes) -> None:
         dest = self.remote or self.peer

@@ -1,7 +1,8 @@
 """A simulated flight controller that behaves like PX4 towards a companion computer, in MAVLink 2 bytes.
 
 It parses what arrives with pymavlink (robust parsing: corrupt, truncated and unknown frames are
-counted and skipped), answers COMMAND_LONG / COMMAND_INT with COMMAND_ACK, and streams HEARTBEAT
+counted and skipped; a whole datagram is parsed alone, so its bad frames cannot reach into the next),
+answers COMMAND_LONG / COMMAND_INT with COMMAND_ACK, and streams HEARTBEAT
 (1 Hz, true base_mode and PX4 custom_mode), ATTITUDE, ATTITUDE_QUATERNION, HIGHRES_IMU, SYS_STATUS,
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE and optionally ODOMETRY, and answers
 TIMESYNC requests with its time since boot. Frames are converted only through `actors.frames`; the
@@ -38,6 +39,7 @@ import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
 from actors import frames
+from actors.autopilot.codec import new_parser, parse_frames
 from sim import px4_modes
 from sim.battery import Battery, BatteryParams
 from sim.fc_params import OBL_LAND, ParamTable, px4_specs
@@ -47,6 +49,13 @@ ACK = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
 UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED_PARAM = -1  # internal: DENIED because a parameter is out of its domain (counted apart)
+MAX_MSG_ID = 2**24 - 1  # MAVLink 2 message ids are 24 bits
+_MISSION_TYPES = (
+    mavlink.MAV_MISSION_TYPE_MISSION,
+    mavlink.MAV_MISSION_TYPE_FENCE,
+    mavlink.MAV_MISSION_TYPE_RALLY,
+)
 FORCE_DISARM_MAGIC = 21196
 TYPE_MASK_IGNORE_RATES = 0b111
 TYPE_MASK_IGNORE_THRUST = 64
@@ -119,7 +128,9 @@ class LinkCounters:
     unknown: int = 0  # good frames of a message id the dialect does not know
     ignored: int = 0  # known messages the flight controller has no use for
     setpoints: int = 0
+    setpoints_refused: int = 0  # SET_ATTITUDE_TARGET with a non-finite field it uses: dropped whole
     commands: int = 0
+    commands_refused: int = 0  # COMMAND_LONG / COMMAND_INT with a parameter it uses out of its domain
     params_refused: int = 0  # PARAM_SET values refused (non-finite, out of limits, unknown choice)
 
 
@@ -139,7 +150,7 @@ class SimFlightController:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.boot_ns = int(boot_ns)
         self.mav = mavlink.MAVLink(None, srcSystem=cfg.system_id, srcComponent=cfg.component_id)
-        self.mav.robust_parsing = True
+        self._parser = new_parser()  # the byte stream's (a datagram gets a parser of its own)
         self.battery = Battery(battery)
         self.counters = LinkCounters()
         self._out: list[bytes] = []
@@ -185,17 +196,19 @@ class SimFlightController:
         self._chunks: dict[tuple[int, int, int], list[str]] = {}  # (system, component, id) -> texts so far
 
     # ------------------------------------------------------------------------- receiving
-    def receive(self, data: bytes, now_ns: int) -> None:
-        """Parse bytes from the link and act on every complete message."""
+    def receive(self, data: bytes, now_ns: int, whole: bool = False) -> int:
+        """Parse bytes from the link and act on every complete message; returns how many valid frames
+        they held. `whole`: `data` is one whole datagram, parsed alone (nothing left over before it
+        counts, and a frame it cuts short is dropped)."""
         if not data:
-            return
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception:  # noqa: BLE001 - pymavlink raises on some malformed input even when robust
-            self.counters.bad_frames += 1
-            msgs = []
+            return 0
+        parser = new_parser() if whole else self._parser
+        msgs, raised = parse_frames(parser, data)
+        self.counters.bad_frames += raised + (1 if whole and parser.buf_len() else 0)
+        before = self.counters.frames
         for msg in msgs:
             self._dispatch(msg, now_ns)
+        return self.counters.frames - before
 
     def _dispatch(self, msg, now_ns: int) -> None:
         kind = msg.get_type()
@@ -283,17 +296,20 @@ class SimFlightController:
         if not self._for_us(msg):
             self.counters.ignored += 1
             return
-        self._send(
-            self.mav.mission_count_encode(
-                msg.get_srcSystem(), msg.get_srcComponent(), 0, int(msg.mission_type)
-            )
-        )
+        src, kind = (msg.get_srcSystem(), msg.get_srcComponent()), int(msg.mission_type)
+        if kind not in _MISSION_TYPES:  # no such list: refused, as PX4 does
+            self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_UNSUPPORTED, kind))
+            return
+        self._send(self.mav.mission_count_encode(*src, 0, kind))
 
     def _on_statustext(self, msg, now_ns: int) -> None:
         """Texts from others on the link (the companion's flight manager), long ones reassembled from
         their chunks (a chunk with fewer than 50 characters is the last)."""
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         text = str(msg.text)
+        if not 0 <= msg.severity <= mavlink.MAV_SEVERITY_DEBUG:
+            self.counters.ignored += 1
+            return
         if int(msg.id) == 0:
             self.pilot_texts.append((now_ns, src[1], int(msg.severity), text))
             return
@@ -310,23 +326,35 @@ class SimFlightController:
             self._chunks.pop(next(iter(self._chunks)))
 
     def _on_set_attitude_target(self, msg, now_ns: int) -> None:
+        """As PX4: a setpoint with a non-finite field that its type_mask uses (or an attitude that is no
+        rotation) is dropped whole and does not count as fresh, so the offboard-loss failsafe runs."""
         if not self._for_us(msg):
             self.counters.ignored += 1
             return
-        self.counters.setpoints += 1
         mask = int(msg.type_mask)
+        rates = (float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate))
+        thrust = float(msg.thrust)
+        q = np.asarray(msg.q, dtype=float)
+        used = []
+        if not mask & TYPE_MASK_IGNORE_RATES:
+            used.extend(rates)
+        if not mask & TYPE_MASK_IGNORE_THRUST:
+            used.append(thrust)
+        if not mask & TYPE_MASK_IGNORE_ATTITUDE:
+            used.extend(q.tolist())
+        if not all(math.isfinite(v) for v in used) or (
+            not mask & TYPE_MASK_IGNORE_ATTITUDE and not np.linalg.norm(q) > 0.5
+        ):
+            self.counters.setpoints_refused += 1
+            return
+        self.counters.setpoints += 1
         self._sp_mask = mask
         if not mask & TYPE_MASK_IGNORE_RATES:
-            rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
-            rates = tuple(float(v) if math.isfinite(v) else 0.0 for v in rates)  # a NaN must not fly
             self._sp_rates_flu = frames.frd_to_flu_xyz(*rates)
         if not mask & TYPE_MASK_IGNORE_THRUST:
-            thrust = float(msg.thrust)
-            self._sp_thrust = 0.0 if not math.isfinite(thrust) else min(1.0, max(0.0, thrust))
+            self._sp_thrust = min(1.0, max(0.0, thrust))
         if not mask & TYPE_MASK_IGNORE_ATTITUDE:
-            q = np.asarray(msg.q, dtype=float)
-            if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
-                self._sp_q_enu_flu = frames.quat_ned_frd_to_enu_flu(q / np.linalg.norm(q))
+            self._sp_q_enu_flu = frames.quat_ned_frd_to_enu_flu(q / np.linalg.norm(q))
         self._setpoint_times.append(now_ns)
         self._last_setpoint_ns = now_ns
 
@@ -344,32 +372,52 @@ class SimFlightController:
             return
         self.counters.commands += 1
         cmd = int(msg.command)
-        result = UNSUPPORTED
-        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            result = (
-                self._arm(now_ns)
-                if p[0] >= 0.5
-                else self._disarm(now_ns, force=_int(p[1]) == FORCE_DISARM_MAGIC)
-            )
-        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            if not _int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                result = UNSUPPORTED
-            else:
-                name = px4_modes.mode_name(_int(p[1]), _int(p[2]))
-                result = DENIED if name is None else self._set_mode(name, now_ns)
-        elif cmd == mavlink.MAV_CMD_NAV_LAND:
-            result = self._set_mode("land", now_ns)
-        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
-            result = self._takeoff(now_ns, p[6], relative=_relative_frame(msg))
-        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_interval(_int(p[0]), p[1])
-        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            result = self._request_message(_int(p[0]), now_ns)
-        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            result = self._request_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now_ns)
+        p = [float(v) for v in p]
+        result = self._run_command(cmd, p, msg, now_ns)
+        if result == DENIED_PARAM:
+            self.counters.commands_refused += 1
+            result = DENIED
         self._send(
             self.mav.command_ack_encode(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         )
+
+    def _run_command(self, cmd: int, p: list[float], msg, now_ns: int) -> int:
+        """A command's result. Every parameter a command uses is checked before it acts: a NaN, an
+        infinity or a value outside the parameter's domain refuses the command (DENIED_PARAM), as
+        PX4 does; parameters a command does not use are not read (clients send NaN there)."""
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            arm = _integer(p[0], 0, 1)
+            if arm is None:
+                return DENIED_PARAM
+            if arm:
+                return self._arm(now_ns)
+            return self._disarm(now_ns, force=_integer(p[1], 0, 2**16) == FORCE_DISARM_MAGIC)
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            base, main, sub = _integer(p[0], 0, 255), _integer(p[1], 0, 255), _integer(p[2], 0, 255)
+            if base is None or main is None or sub is None:
+                return DENIED_PARAM
+            if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return UNSUPPORTED
+            name = px4_modes.mode_name(main, sub)
+            return DENIED if name is None else self._set_mode(name, now_ns)
+        if cmd == mavlink.MAV_CMD_NAV_LAND:
+            return self._set_mode("land", now_ns)
+        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            if math.isinf(p[6]):
+                return DENIED_PARAM
+            return self._takeoff(now_ns, p[6], relative=_relative_frame(msg))
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id = _integer(p[0], 0, MAX_MSG_ID)
+            interval_us = p[1]
+            if msg_id is None or not (interval_us in (-1.0, 0.0) or 1.0 <= interval_us < math.inf):
+                return DENIED_PARAM
+            return self._set_interval(msg_id, interval_us)
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            msg_id = _integer(p[0], 0, MAX_MSG_ID)
+            return DENIED_PARAM if msg_id is None else self._request_message(msg_id, now_ns)
+        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return self._request_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now_ns)
+        return UNSUPPORTED
 
     def _setpoints_streaming(self, now_ns: int) -> bool:
         """Setpoints arrive faster than `setpoint_min_rate_hz`: the last is fresh, and the ones of the
@@ -410,7 +458,7 @@ class SimFlightController:
         if self.home_enu is None or self._pos_enu is None:
             return TEMP_REJECTED
         home_z = float(self.home_enu[2])
-        if not math.isfinite(alt_p7):
+        if math.isnan(alt_p7):
             z = home_z + self.param["MIS_TAKEOFF_ALT"]
         else:
             z = home_z + alt_p7 if relative else alt_p7 - self.config.origin_alt_m
@@ -452,8 +500,6 @@ class SimFlightController:
         name = _message_name(msg_id)
         if name not in self._interval_ns:
             return UNSUPPORTED
-        if not math.isfinite(interval_us):
-            return DENIED
         if interval_us == -1:
             self._interval_ns[name] = 0
         elif interval_us > 0:
@@ -813,9 +859,12 @@ class SimFlightController:
         return data
 
 
-def _int(value: float) -> int:
-    """A command's float parameter as the integer it carries; 0 for NaN, infinities and the absurd."""
-    return int(value) if math.isfinite(value) and abs(value) < 2**31 else 0
+def _integer(value: float, lo: int, hi: int) -> int | None:
+    """A command's float parameter as the integer it carries (rounded, as PX4 does), or None when it
+    carries none: NaN, an infinity, or outside lo..hi."""
+    if not math.isfinite(value) or not lo - 0.5 < value < hi + 0.5:
+        return None
+    return int(math.floor(value + 0.5))
 
 
 def _int16(value: float) -> int:

@@ -122,7 +122,9 @@ class World(Actor):
             if self.verdict != "flying":
                 break
             fc, quad = self.fc, self.quad
-            fc.receive(self.link.read_nowait(), now)
+            for chunk in self.link.read_chunks_nowait():
+                if fc.receive(chunk.data, now, chunk.whole):
+                    self.link.offer_peer(chunk.sender)  # only a valid frame may choose where replies go
             fc.update(now, quad)
             fc.telemetry(now, quad)
             out = fc.take_output()
@@ -288,7 +290,9 @@ class World(Actor):
                 "bad_bytes": c.bad_bytes,
                 "unknown": c.unknown,
                 "setpoints": c.setpoints,
+                "setpoints_refused": c.setpoints_refused,
                 "commands": c.commands,
+                "commands_refused": c.commands_refused,
             }
             out["battery_remaining"] = self.fc.battery.remaining
         return out

@@ -97,23 +97,69 @@ def test_pty_round_trip_through_pyserial():
     assert got == payload and back == payload[::-1]
 
 
-def test_udp_round_trip_replies_to_the_last_sender():
+def test_udp_round_trip_replies_to_the_sender_the_reader_offers():
     async def main():
         server = await UdpLink.open(local=("127.0.0.1", 0))
         client = await UdpLink.open(remote=server.local_address)
         server.write(b"nobody yet")  # no peer known: dropped and counted
         client.write(b"hello")
-        got = await asyncio.wait_for(server.read(), 5)
+        client.write(b"again")
+        chunks = []
+        while len(chunks) < 2:
+            chunks += await asyncio.wait_for(server.read_chunks(), 5)
+        server.write(b"not yet")  # a datagram alone does not choose the peer: the reader does
+        server.offer_peer(chunks[0].sender)
         server.write(b"world")
         back = await asyncio.wait_for(client.read(), 5)
         dropped = server.stats.bytes_dropped
         server.close()
         client.close()
-        eof = await server.read()
-        return got, back, dropped, eof
+        eof = await server.read_chunks()
+        return chunks, ("127.0.0.1", client.local_address[1]), back, dropped, eof
 
-    got, back, dropped, eof = asyncio.run(main())
-    assert (got, back, dropped, eof) == (b"hello", b"world", len(b"nobody yet"), b"")
+    chunks, client_addr, back, dropped, eof = asyncio.run(main())
+    assert [(c.data, c.sender, c.whole) for c in chunks] == [
+        (b"hello", client_addr, True),
+        (b"again", client_addr, True),
+    ]
+    assert (back, dropped, eof) == (b"world", len(b"nobody yet") + len(b"not yet"), [])
+
+
+def test_udp_peer_policies():
+    """ "first" locks to the first sender offered and refuses the others' datagrams; "latest" follows."""
+
+    async def main(policy):
+        server = await UdpLink.open(local=("127.0.0.1", 0), peer_policy=policy)
+        a = await UdpLink.open(remote=server.local_address)
+        b = await UdpLink.open(remote=server.local_address)
+        a.write(b"a1")
+        first = await asyncio.wait_for(server.read_chunks(), 5)
+        server.offer_peer(first[0].sender)
+        b.write(b"b1")
+        await asyncio.sleep(0.2)
+        heard = server.read_chunks_nowait()
+        for c in heard:
+            server.offer_peer(c.sender)
+        server.write(b"reply")
+        await asyncio.sleep(0.2)
+        got = (a.read_nowait(), b.read_nowait(), [c.data for c in heard], server.stats.datagrams_refused)
+        for link in (server, a, b):
+            link.close()
+        return got
+
+    assert asyncio.run(main("first")) == (b"reply", b"", [], 1)
+    assert asyncio.run(main("latest")) == (b"", b"reply", [b"b1"], 0)
+    with pytest.raises(ValueError, match="peer policy"):
+        UdpLink(peer_policy="any")
+
+
+def test_stream_links_read_one_chunk_without_a_sender():
+    clock = SimClock()
+    a, b = MemoryLink.pair(clock)
+    a.write(b"ab")
+    a.write(b"cd")
+    assert [(c.data, c.sender, c.whole) for c in b.read_chunks_nowait()] == [(b"abcd", None, False)]
+    assert b.read_chunks_nowait() == []
 
 
 def test_wall_clock_memory_link():

@@ -26,8 +26,9 @@ from runtime import Actor, Input, Output, s_to_ns
 from runtime.bytelink import ByteLink, SerialLink, UdpLink, parse_host_port
 
 
-async def open_link(url: str) -> ByteLink:
-    """A byte link from a URL: serial:DEVICE[:BAUD], udp:HOST:PORT (send to), udpin:HOST:PORT (listen)."""
+async def open_link(url: str, udp_peer: str = "first") -> ByteLink:
+    """A byte link from a URL: serial:DEVICE[:BAUD], udp:HOST:PORT (send to), udpin:HOST:PORT (listen,
+    replying to the sender of valid frames that `udp_peer` allows: "first" or "latest")."""
     kind, _, rest = url.partition(":")
     if kind == "serial":
         device, _, baud = rest.partition(":")
@@ -37,7 +38,7 @@ async def open_link(url: str) -> ByteLink:
     if kind == "udp":
         return await UdpLink.open(remote=parse_host_port(rest, f"autopilot url {url!r}"))
     if kind == "udpin":
-        return await UdpLink.open(local=parse_host_port(rest, f"autopilot url {url!r}"))
+        return await UdpLink.open(local=parse_host_port(rest, f"autopilot url {url!r}"), peer_policy=udp_peer)
     raise ValueError(f"autopilot url {url!r}: expected serial:..., udp:HOST:PORT or udpin:HOST:PORT")
 
 
@@ -64,12 +65,14 @@ class AutopilotLink(Actor):
         self._last_odom_ns = -(10**18)
         self._tasks: list[Any] = []
         self._ack_waiters: dict[int, Any] = {}  # command id -> future woken with its result
+        self.setpoints_refused = 0  # non-finite setpoints not sent (the FC's offboard-loss failsafe follows)
+        self._refusing = False
 
     async def setup(self) -> None:
         if self.link is None or self.link.closed:
             if self.config.url == "memory":
                 raise ValueError(f"actor {self.name}: url 'memory' needs a link object passed in code")
-            self.link = await open_link(self.config.url)
+            self.link = await open_link(self.config.url, self.config.udp_peer)
 
     async def _event(self, kind: str, text: str, level: str = "info") -> None:
         await self.events.send(Event(self.clock.now_ns(), self.name, kind, text, level))
@@ -88,20 +91,26 @@ class AutopilotLink(Actor):
                 task.cancel()
 
     async def _read_loop(self) -> None:
+        stats = self.proto.codec.stats
         while True:
-            data = await self.link.read()
-            if not data:
+            chunks = await self.link.read_chunks()
+            if not chunks:
                 await self._event("link_closed", f"{self.link!r} closed", "error")
                 return
-            for msg in self.proto.receive(data, self.clock.now_ns()):
-                if isinstance(msg, FlightControllerState):
-                    await self.state.send(msg)
-                elif isinstance(msg, ImuSample):
-                    await self.imu.send(msg)
-                elif isinstance(msg, Attitude):
-                    await self.attitude.send(msg)
-                elif isinstance(msg, Odometry):
-                    await self.fc_odometry.send(msg)
+            for chunk in chunks:
+                valid = stats.frames_in
+                msgs = self.proto.receive(chunk.data, self.clock.now_ns(), chunk.whole)
+                if stats.frames_in > valid:
+                    self.link.offer_peer(chunk.sender)  # only a valid frame may choose where we send
+                for msg in msgs:
+                    if isinstance(msg, FlightControllerState):
+                        await self.state.send(msg)
+                    elif isinstance(msg, ImuSample):
+                        await self.imu.send(msg)
+                    elif isinstance(msg, Attitude):
+                        await self.attitude.send(msg)
+                    elif isinstance(msg, Odometry):
+                        await self.fc_odometry.send(msg)
             for command_id in [c for c in self._ack_waiters if c in self.proto.fc.acks]:
                 self.clock.wake(self._ack_waiters.pop(command_id), self.proto.fc.acks.pop(command_id))
 
@@ -122,11 +131,22 @@ class AutopilotLink(Actor):
 
     # -- inputs -------------------------------------------------------------------------------
     async def on_setpoint(self, sp: RateThrustSetpoint) -> None:
+        """Sent as SET_ATTITUDE_TARGET; a non-finite one is refused, counted and reported once per run
+        of them, and does not count as streaming (so the FC's offboard-loss failsafe starts)."""
         now = self.clock.now_ns()
+        try:
+            frame = self.proto.setpoint(sp, now)
+        except ValueError as exc:
+            self.setpoints_refused += 1
+            if not self._refusing:
+                self._refusing = True
+                await self._event("setpoint_refused", str(exc), "error")
+            return
+        self._refusing = False
         if self._last_setpoint_ns is None or now - self._last_setpoint_ns > s_to_ns(0.5):
             self._streak_start_ns = now  # a gap over 0.5 s (below 2 Hz) starts the streak again
         self._last_setpoint_ns = now
-        self.link.write(self.proto.setpoint(sp, now))
+        self.link.write(frame)
 
     async def on_odometry(self, odom: Odometry) -> None:
         if self.config.odometry_to_fc_hz <= 0:

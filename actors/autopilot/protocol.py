@@ -33,6 +33,7 @@ class AutopilotConfig:
     """How the companion talks to its flight controller. Every field has its unit in its name."""
 
     url: str = "memory"  # "serial:/dev/ttyHS1:921600", "udp:HOST:PORT" (send to), "udpin:HOST:PORT" (listen)
+    udp_peer: str = "first"  # udpin: reply to the first sender of a valid frame ("first") or the latest
     system_id: int = 1  # the vehicle's system id (the companion shares it)
     component_id: int = px4.COMPANION_COMPONENT
     target_system: int = 1
@@ -51,7 +52,10 @@ class AutopilotConfig:
         extra = sorted(set(data) - known)
         if extra:
             raise ValueError(f"{where}: unknown key(s) {extra}; expected some of {sorted(known)}")
-        return cls(**data)
+        config = cls(**data)
+        if config.udp_peer not in ("first", "latest"):
+            raise ValueError(f"{where}: udp_peer {config.udp_peer!r}, expected 'first' or 'latest'")
+        return config
 
 
 @dataclass
@@ -86,7 +90,16 @@ class CompanionProtocol:
         return self.codec.encode(mav.heartbeat_encode(px4.COMPANION_TYPE, px4.COMPANION_AUTOPILOT, 0, 0, 4))
 
     def setpoint(self, sp: RateThrustSetpoint, now_ns: int) -> bytes:
-        """SET_ATTITUDE_TARGET: body rates (FRD) and normalised thrust; the attitude is ignored."""
+        """SET_ATTITUDE_TARGET: body rates (FRD) and normalised thrust; the attitude is ignored.
+
+        A non-finite rate or thrust raises ValueError and nothing is built: PX4 would drop it, and a
+        thrust of NaN must never be clipped into a number that flies."""
+        values = (*np.ravel(sp.body_rates_rps), sp.thrust_n)
+        if len(values) != 4 or not np.all(np.isfinite(values)):
+            raise ValueError(
+                f"setpoint at {sp.stamp_ns} ns: body rates {tuple(np.ravel(sp.body_rates_rps))} rad/s and "
+                f"thrust {sp.thrust_n} N must be 3 + 1 finite numbers"
+            )
         rates = frames.flu_to_frd(sp.body_rates_rps)
         thrust = float(np.clip(sp.thrust_n / self.config.max_thrust_n, 0.0, 1.0))
         c = self.config
@@ -158,10 +171,11 @@ class CompanionProtocol:
         return self.codec.encode(msg)
 
     # -- understanding ----------------------------------------------------------------------
-    def receive(self, data: bytes, now_ns: int) -> list[Any]:
-        """Parse bytes from the FC; returns our typed messages (state changes, IMU, attitude, odometry)."""
+    def receive(self, data: bytes, now_ns: int, whole: bool = False) -> list[Any]:
+        """Parse bytes from the FC (`whole`: one whole datagram, parsed alone); returns our typed
+        messages (state changes, IMU, attitude, odometry)."""
         out: list[Any] = []
-        for msg in self.codec.decode(data):
+        for msg in self.codec.decode(data, whole):
             kind = msg.get_type()
             if kind == "HEARTBEAT":
                 if msg.get_srcComponent() != self.config.target_component or msg.type == px4.COMPANION_TYPE:

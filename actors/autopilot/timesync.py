@@ -70,8 +70,8 @@ class _KeepingCodec(MavlinkCodec):
         super().__init__(system_id, component_id)
         self.last: list[Any] = []
 
-    def decode(self, data: bytes) -> list[Any]:
-        self.last = super().decode(data)
+    def decode(self, data: bytes, whole: bool = False) -> list[Any]:
+        self.last = super().decode(data, whole)
         return self.last
 
 
@@ -97,8 +97,8 @@ class TimesyncProtocol(CompanionProtocol):
     def message_interval(self, msg_id: int, rate_hz: float) -> bytes:
         return self.command(CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / rate_hz)
 
-    def receive(self, data: bytes, now_ns: int) -> list[Any]:
-        out = super().receive(data, now_ns)
+    def receive(self, data: bytes, now_ns: int, whole: bool = False) -> list[Any]:
+        out = super().receive(data, now_ns, whole)
         imu_stamps = []
         for msg in self.codec.last:
             kind = msg.get_type()

@@ -1,6 +1,7 @@
 """`canopy fc`: the simulated flight controller on its own, in real time, for any MAVLink client.
 
-    canopy fc --udp 127.0.0.1:14580            # listen there; reply to whoever talks (MAVSDK udpout://)
+    canopy fc --udp 127.0.0.1:14580            # listen there; reply to the first valid sender (MAVSDK udpout://)
+    canopy fc --udp 127.0.0.1:14580 --udp-peer latest   # follow whoever last sent a valid frame
     canopy fc --udp-out 127.0.0.1:14540        # send there, like PX4 SITL (MAVSDK udpin://, QGC)
     canopy fc --pty                            # print a pseudo-terminal path to open as a serial port
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import signal
 import sys
 from pathlib import Path
@@ -31,9 +33,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "to any client (MAVSDK, a ground station, the canopy daemon).",
     )
     where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--udp", metavar="HOST:PORT", help="bind here and reply to the last sender")
+    where.add_argument(
+        "--udp", metavar="HOST:PORT", help="bind here and reply to the client (see --udp-peer)"
+    )
     where.add_argument("--udp-out", metavar="HOST:PORT", help="send here (the client listens), like PX4 SITL")
     where.add_argument("--pty", action="store_true", help="a pseudo-terminal; its slave path is printed")
+    p.add_argument(
+        "--udp-peer",
+        choices=("first", "latest"),
+        default="first",
+        help="UDP: reply to the first sender of a valid MAVLink frame and ignore every other sender "
+        "(first, the default), or to whoever sent the latest valid frame (latest). Garbage never "
+        "moves the link",
+    )
     p.add_argument(
         "--orchard", type=Path, metavar="FILE.npz", help="an orchard to collide with (default none)"
     )
@@ -63,7 +75,25 @@ def _xyz(text: str) -> tuple[float, float, float]:
         x, y, z = (float(v) for v in text.split(","))
     except ValueError:
         raise UsageError(f"--start: expected X,Y,Z in metres, got {text!r}") from None
+    if not all(math.isfinite(v) and abs(v) <= 1e6 for v in (x, y, z)):
+        raise UsageError(f"--start: X,Y,Z must be finite and within 1000 km, got {text!r}")
     return x, y, z
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Every numeric option within its domain (NaN fails every comparison, so each is spelled out)."""
+    if args.seed < 0:
+        raise UsageError(f"--seed must be a non-negative integer, got {args.seed}")
+    if args.duration_s is not None and not 0 < args.duration_s < math.inf:
+        raise UsageError(f"--duration-s must be a positive number of seconds, got {args.duration_s}")
+    if not 0 < args.offboard_loss_timeout_s <= 60:  # PX4's limits for COM_OF_LOSS_T
+        raise UsageError(
+            f"--offboard-loss-timeout-s must be within 0..60 s, got {args.offboard_loss_timeout_s}"
+        )
+    if not 0 <= args.odometry_hz <= 1000:
+        raise UsageError(f"--odometry-hz must be within 0..1000 Hz, got {args.odometry_hz}")
+    if not 0 < args.radius_m <= 10:
+        raise UsageError(f"--radius-m must be within 0..10 m, got {args.radius_m}")
 
 
 def _origin(text: str) -> tuple[float, float, float]:
@@ -87,12 +117,7 @@ def main(args: argparse.Namespace) -> int:
         remote = parse_host_port(args.udp_out, "--udp-out") if args.udp_out else None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    if args.duration_s is not None and args.duration_s <= 0:
-        raise UsageError(f"--duration-s must be positive, got {args.duration_s}")
-    if not 0 < args.offboard_loss_timeout_s <= 60:  # PX4's limits for COM_OF_LOSS_T
-        raise UsageError(
-            f"--offboard-loss-timeout-s must be within 0..60 s, got {args.offboard_loss_timeout_s}"
-        )
+    _check_options(args)
     start = _xyz(args.start)
     origin = None if args.origin is None else _origin(args.origin)
     orchard = None
@@ -123,7 +148,7 @@ async def _serve(args, local, remote, start, orchard, origin) -> dict:
         where = f"pty {link.slave_path}"
     else:
         try:
-            link = await UdpLink.open(local=local, remote=remote)
+            link = await UdpLink.open(local=local, remote=remote, peer_policy=args.udp_peer)
         except OSError as exc:
             raise UsageError(f"cannot open UDP {args.udp or args.udp_out}: {exc}") from None
         host, port = link.local_address
