@@ -500,6 +500,8 @@ class SimFlightController:
         name = _message_name(msg_id)
         if name not in self._interval_ns:
             return UNSUPPORTED
+        if name == "HEARTBEAT":  # the link's sign of life, at 1 Hz whatever a client asks
+            return DENIED
         if interval_us == -1:
             self._interval_ns[name] = 0
         elif interval_us > 0:
