@@ -26,7 +26,7 @@ from actors.autopilot.actor import AutopilotLink
 from actors.autopilot.codec import MavlinkCodec
 from actors.autopilot.protocol import AutopilotConfig, CompanionProtocol
 from actors.messages import Event, RateThrustSetpoint
-from runtime import Actor, Graph, Input, Output, SimClock
+from runtime import Actor, Graph, Input, Output, SimClock, WallClock
 from runtime.bytelink import MemoryLink
 from sim.flight_controller import SimFlightController
 from sim.quadrotor import Quadrotor, QuadrotorParams
@@ -62,10 +62,14 @@ class Rig:
         self.heard: list[tuple[int, object]] = []  # (t, message) from the controller
         self.companion = new_mav(1, 191)
 
-    def tick(self, frames=(), whole=True):
+    def tick(self, frames=(), whole=False):
+        """`whole`: each frame came as a datagram of its own; else they continue a byte stream."""
         fc, quad = self.fc, self.quad
         for f in frames:
-            fc.receive(f, self.now, whole)
+            if whole:
+                fc.receive(f, self.now, whole=True)
+            else:
+                fc.receive(f, self.now)
         fc.update(self.now, quad)
         fc.telemetry(self.now, quad)
         self.heard += [(self.now, m) for m in new_mav().parse_buffer(fc.take_output()) or []]
@@ -444,6 +448,42 @@ def test_a_corrupted_datagram_does_not_swallow_the_next_command(fc_process):
     got = a.listen(1.0, heartbeat_every_s=None)
     assert a.acks(got, ARM) == [mavlink.MAV_RESULT_ACCEPTED]
     assert a.acks(got, REQUEST) == []
+
+
+@pytest.mark.timeout(30)
+def test_garbage_does_not_take_the_companions_udp_link():
+    """The autopilot link listening on UDP (udpin:) replies to the flight controller that spoke
+    first; another port's garbage, and then its valid frames, do not redirect its heartbeats."""
+    port = free_udp_port()
+
+    async def main():
+        config = AutopilotConfig(url=f"udpin:127.0.0.1:{port}", heartbeat_period_s=0.1)
+        g = Graph("companion")
+        g.add(AutopilotLink("autopilot", config))
+        fc, attacker = Client(port, system=1, component=1), Client(port, system=66)
+
+        async def script():
+            await asyncio.sleep(0.5)
+            for i in range(40):
+                if i < 10 or i >= 30:  # silent in between: only the attacker speaks then
+                    fc.send(fc.mav.heartbeat_encode(2, 12, 0, 0, 4))
+                if i == 10:
+                    attacker.send_raw(b"\x00garbage\xfd\x01\x02")
+                if i == 20:
+                    attacker.heartbeat()
+                fc.poll()
+                attacker.poll()
+                await asyncio.sleep(0.05)
+            g.request_stop()
+
+        await asyncio.gather(g.run(WallClock(), seed=0, duration_s=10.0), script())
+        return fc, attacker
+
+    fc, attacker = asyncio.run(main())
+    t_first = fc.heard[0][0]
+    late = [t for t, m in fc.heard if m.get_type() == "HEARTBEAT" and t > t_first + 1.0]
+    assert len(late) >= 8, "the flight controller stopped hearing the companion"
+    assert attacker.heard == [], "another port took the companion's link"
 
 
 def test_the_companion_codec_starts_each_datagram_afresh_and_keeps_a_stream():
