@@ -567,3 +567,37 @@ def test_fuzz_storm_over_udp_canopy_fc_keeps_answering(fc_process):
     rc, out, err = fc.stop()
     assert rc == 0, err
     assert '"verdict": "flying"' in out and "Traceback" not in err
+
+
+# ------------------------------------------------------------------------- canopy fc's own options
+
+
+@pytest.mark.parametrize(
+    "args,option",
+    [
+        (["--start", "nan,0,0"], "--start"),
+        (["--start", "0,inf,0"], "--start"),
+        (["--start", "1,2"], "--start"),
+        (["--duration-s", "nan"], "--duration-s"),
+        (["--duration-s", "inf"], "--duration-s"),
+        (["--duration-s", "-1"], "--duration-s"),
+        (["--offboard-loss-timeout-s", "nan"], "--offboard-loss-timeout-s"),
+        (["--odometry-hz", "nan"], "--odometry-hz"),
+        (["--odometry-hz", "-5"], "--odometry-hz"),
+        (["--radius-m", "nan"], "--radius-m"),
+        (["--radius-m", "0"], "--radius-m"),
+        (["--seed", "-1"], "--seed"),
+        (["--origin", "nan,0,0"], "--origin"),
+        (["--udp-peer", "anyone"], "--udp-peer"),
+    ],
+)
+def test_canopy_fc_refuses_options_outside_their_domain(args, option, capsys):
+    """Exit 2 with a message naming the option, before any link is opened."""
+    from canopy.cli import main
+
+    try:
+        rc = main(["fc", "--pty", "--duration-s", "1", *args])  # a run that was let through ends
+    except SystemExit as exc:  # argparse's own refusals (a choice, a type)
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2 and option in err and "Traceback" not in err, err
