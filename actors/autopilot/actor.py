@@ -2,7 +2,8 @@
 
 Streams the controller's setpoints as SET_ATTITUDE_TARGET, sends the companion heartbeat at 1 Hz,
 runs the arm-and-offboard sequence on request (setpoints pre-streamed, each command retried until
-acknowledged), forwards the FC's IMU, attitude and state, and reports a silent link.
+acknowledged), forwards the FC's IMU, attitude and state, reports a silent link, and passes the
+flight manager's lines for the pilot on as STATUSTEXT (which the FC shows the ground station).
 """
 
 from __future__ import annotations
@@ -18,14 +19,16 @@ from actors.messages import (
     FlightControllerState,
     ImuSample,
     Odometry,
+    PilotText,
     RateThrustSetpoint,
 )
 from runtime import Actor, Input, Output, s_to_ns
 from runtime.bytelink import ByteLink, SerialLink, UdpLink, parse_host_port
 
 
-async def open_link(url: str) -> ByteLink:
-    """A byte link from a URL: serial:DEVICE[:BAUD], udp:HOST:PORT (send to), udpin:HOST:PORT (listen)."""
+async def open_link(url: str, udp_peer: str = "first") -> ByteLink:
+    """A byte link from a URL: serial:DEVICE[:BAUD], udp:HOST:PORT (send to), udpin:HOST:PORT (listen,
+    replying to the sender of valid frames that `udp_peer` allows: "first" or "latest")."""
     kind, _, rest = url.partition(":")
     if kind == "serial":
         device, _, baud = rest.partition(":")
@@ -35,7 +38,7 @@ async def open_link(url: str) -> ByteLink:
     if kind == "udp":
         return await UdpLink.open(remote=parse_host_port(rest, f"autopilot url {url!r}"))
     if kind == "udpin":
-        return await UdpLink.open(local=parse_host_port(rest, f"autopilot url {url!r}"))
+        return await UdpLink.open(local=parse_host_port(rest, f"autopilot url {url!r}"), peer_policy=udp_peer)
     raise ValueError(f"autopilot url {url!r}: expected serial:..., udp:HOST:PORT or udpin:HOST:PORT")
 
 
@@ -43,6 +46,7 @@ class AutopilotLink(Actor):
     setpoint = Input(RateThrustSetpoint, "from the trajectory controller")
     request = Input(AutopilotRequest, "arm_offboard, land, hold, disarm")
     odometry = Input(Odometry, "our estimate, forwarded as external vision when enabled")
+    pilot_text = Input(PilotText, "lines for the pilot's console, sent as STATUSTEXT")
     state = Output(FlightControllerState)
     imu = Output(ImuSample)
     attitude = Output(Attitude)
@@ -61,12 +65,14 @@ class AutopilotLink(Actor):
         self._last_odom_ns = -(10**18)
         self._tasks: list[Any] = []
         self._ack_waiters: dict[int, Any] = {}  # command id -> future woken with its result
+        self.setpoints_refused = 0  # non-finite setpoints not sent (the FC's offboard-loss failsafe follows)
+        self._refusing = False
 
     async def setup(self) -> None:
         if self.link is None or self.link.closed:
             if self.config.url == "memory":
                 raise ValueError(f"actor {self.name}: url 'memory' needs a link object passed in code")
-            self.link = await open_link(self.config.url)
+            self.link = await open_link(self.config.url, self.config.udp_peer)
 
     async def _event(self, kind: str, text: str, level: str = "info") -> None:
         await self.events.send(Event(self.clock.now_ns(), self.name, kind, text, level))
@@ -85,20 +91,26 @@ class AutopilotLink(Actor):
                 task.cancel()
 
     async def _read_loop(self) -> None:
+        stats = self.proto.codec.stats
         while True:
-            data = await self.link.read()
-            if not data:
+            chunks = await self.link.read_chunks()
+            if not chunks:
                 await self._event("link_closed", f"{self.link!r} closed", "error")
                 return
-            for msg in self.proto.receive(data, self.clock.now_ns()):
-                if isinstance(msg, FlightControllerState):
-                    await self.state.send(msg)
-                elif isinstance(msg, ImuSample):
-                    await self.imu.send(msg)
-                elif isinstance(msg, Attitude):
-                    await self.attitude.send(msg)
-                elif isinstance(msg, Odometry):
-                    await self.fc_odometry.send(msg)
+            for chunk in chunks:
+                valid = stats.frames_in
+                msgs = self.proto.receive(chunk.data, self.clock.now_ns(), chunk.whole)
+                if stats.frames_in > valid:
+                    self.link.offer_peer(chunk.sender)  # only a valid frame may choose where we send
+                for msg in msgs:
+                    if isinstance(msg, FlightControllerState):
+                        await self.state.send(msg)
+                    elif isinstance(msg, ImuSample):
+                        await self.imu.send(msg)
+                    elif isinstance(msg, Attitude):
+                        await self.attitude.send(msg)
+                    elif isinstance(msg, Odometry):
+                        await self.fc_odometry.send(msg)
             for command_id in [c for c in self._ack_waiters if c in self.proto.fc.acks]:
                 self.clock.wake(self._ack_waiters.pop(command_id), self.proto.fc.acks.pop(command_id))
 
@@ -119,11 +131,22 @@ class AutopilotLink(Actor):
 
     # -- inputs -------------------------------------------------------------------------------
     async def on_setpoint(self, sp: RateThrustSetpoint) -> None:
+        """Sent as SET_ATTITUDE_TARGET; a non-finite one is refused, counted and reported once per run
+        of them, and does not count as streaming (so the FC's offboard-loss failsafe starts)."""
         now = self.clock.now_ns()
+        try:
+            frame = self.proto.setpoint(sp, now)
+        except ValueError as exc:
+            self.setpoints_refused += 1
+            if not self._refusing:
+                self._refusing = True
+                await self._event("setpoint_refused", str(exc), "error")
+            return
+        self._refusing = False
         if self._last_setpoint_ns is None or now - self._last_setpoint_ns > s_to_ns(0.5):
             self._streak_start_ns = now  # a gap over 0.5 s (below 2 Hz) starts the streak again
         self._last_setpoint_ns = now
-        self.link.write(self.proto.setpoint(sp, now))
+        self.link.write(frame)
 
     async def on_odometry(self, odom: Odometry) -> None:
         if self.config.odometry_to_fc_hz <= 0:
@@ -132,6 +155,9 @@ class AutopilotLink(Actor):
         if now - self._last_odom_ns >= s_to_ns(1.0 / self.config.odometry_to_fc_hz):
             self._last_odom_ns = now
             self.link.write(self.proto.odometry(odom, now))
+
+    async def on_pilot_text(self, msg: PilotText) -> None:
+        self.link.write(self.proto.status_text(msg))
 
     async def on_request(self, req: AutopilotRequest) -> None:
         sequences = {

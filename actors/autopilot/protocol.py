@@ -14,9 +14,18 @@ import numpy as np
 from actors import frames
 from actors.autopilot import px4
 from actors.autopilot.codec import MavlinkCodec
-from actors.messages import Attitude, FlightControllerState, ImuSample, Odometry, RateThrustSetpoint
+from actors.messages import (
+    SEVERITIES,
+    Attitude,
+    FlightControllerState,
+    ImuSample,
+    Odometry,
+    PilotText,
+    RateThrustSetpoint,
+)
 
 MAV_RESULT_ACCEPTED = 0
+STATUSTEXT_LEN = 50  # characters (UTF-8 bytes) in one STATUSTEXT
 
 
 @dataclass(frozen=True)
@@ -24,6 +33,7 @@ class AutopilotConfig:
     """How the companion talks to its flight controller. Every field has its unit in its name."""
 
     url: str = "memory"  # "serial:/dev/ttyHS1:921600", "udp:HOST:PORT" (send to), "udpin:HOST:PORT" (listen)
+    udp_peer: str = "first"  # udpin: reply to the first sender of a valid frame ("first") or the latest
     system_id: int = 1  # the vehicle's system id (the companion shares it)
     component_id: int = px4.COMPANION_COMPONENT
     target_system: int = 1
@@ -42,7 +52,10 @@ class AutopilotConfig:
         extra = sorted(set(data) - known)
         if extra:
             raise ValueError(f"{where}: unknown key(s) {extra}; expected some of {sorted(known)}")
-        return cls(**data)
+        config = cls(**data)
+        if config.udp_peer not in ("first", "latest"):
+            raise ValueError(f"{where}: udp_peer {config.udp_peer!r}, expected 'first' or 'latest'")
+        return config
 
 
 @dataclass
@@ -64,6 +77,7 @@ class CompanionProtocol:
         self.codec = MavlinkCodec(config.system_id, config.component_id)
         self.fc = FcView()
         self.boot_ns: int | None = None
+        self._text_id = 0  # the last long STATUSTEXT's id (1..65535; 0 marks a single chunk)
 
     # -- building -------------------------------------------------------------------------
     def _ms(self, now_ns: int) -> int:
@@ -76,7 +90,16 @@ class CompanionProtocol:
         return self.codec.encode(mav.heartbeat_encode(px4.COMPANION_TYPE, px4.COMPANION_AUTOPILOT, 0, 0, 4))
 
     def setpoint(self, sp: RateThrustSetpoint, now_ns: int) -> bytes:
-        """SET_ATTITUDE_TARGET: body rates (FRD) and normalised thrust; the attitude is ignored."""
+        """SET_ATTITUDE_TARGET: body rates (FRD) and normalised thrust; the attitude is ignored.
+
+        A non-finite rate or thrust raises ValueError and nothing is built: PX4 would drop it, and a
+        thrust of NaN must never be clipped into a number that flies."""
+        values = (*np.ravel(sp.body_rates_rps), sp.thrust_n)
+        if len(values) != 4 or not np.all(np.isfinite(values)):
+            raise ValueError(
+                f"setpoint at {sp.stamp_ns} ns: body rates {tuple(np.ravel(sp.body_rates_rps))} rad/s and "
+                f"thrust {sp.thrust_n} N must be 3 + 1 finite numbers"
+            )
         rates = frames.flu_to_frd(sp.body_rates_rps)
         thrust = float(np.clip(sp.thrust_n / self.config.max_thrust_n, 0.0, 1.0))
         c = self.config
@@ -107,6 +130,26 @@ class CompanionProtocol:
     def arm(self, arm: bool = True) -> bytes:
         return self.command(px4.CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
 
+    def status_text(self, msg: PilotText) -> bytes:
+        """STATUSTEXT for the pilot's console, with MAV_SEVERITY numbered as RFC 5424. A text longer
+        than one message goes in chunks of 50 bytes under one id; a chunk with a NUL (a short one, or
+        an empty one after a text of whole chunks) is the last."""
+        if msg.severity not in SEVERITIES:
+            raise ValueError(f"pilot text severity {msg.severity!r}: expected one of {SEVERITIES}")
+        severity = SEVERITIES.index(msg.severity)
+        data = msg.text.encode("utf-8", "replace")
+        mav = self.codec.mav
+        if len(data) <= STATUSTEXT_LEN:
+            return self.codec.encode(mav.statustext_encode(severity, data))
+        self._text_id = self._text_id % 0xFFFF + 1
+        chunks = [data[i : i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)][:255]
+        if len(chunks[-1]) == STATUSTEXT_LEN:
+            chunks.append(b"")
+        return b"".join(
+            self.codec.encode(mav.statustext_encode(severity, c, self._text_id, k))
+            for k, c in enumerate(chunks)
+        )
+
     def odometry(self, odom: Odometry, now_ns: int) -> bytes:
         """Our estimate as external vision for PX4 (MAV_FRAME_LOCAL_NED=1, body FRD=12)."""
         p = frames.enu_to_ned(odom.position_m)
@@ -128,10 +171,11 @@ class CompanionProtocol:
         return self.codec.encode(msg)
 
     # -- understanding ----------------------------------------------------------------------
-    def receive(self, data: bytes, now_ns: int) -> list[Any]:
-        """Parse bytes from the FC; returns our typed messages (state changes, IMU, attitude, odometry)."""
+    def receive(self, data: bytes, now_ns: int, whole: bool = False) -> list[Any]:
+        """Parse bytes from the FC (`whole`: one whole datagram, parsed alone); returns our typed
+        messages (state changes, IMU, attitude, odometry)."""
         out: list[Any] = []
-        for msg in self.codec.decode(data):
+        for msg in self.codec.decode(data, whole):
             kind = msg.get_type()
             if kind == "HEARTBEAT":
                 if msg.get_srcComponent() != self.config.target_component or msg.type == px4.COMPANION_TYPE:
