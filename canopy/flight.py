@@ -21,7 +21,15 @@ from actors.messages import Odometry
 from actors.mission import Mission
 from actors.planner.rappids import PlannerConfig
 from actors.reconstruction.align import ate_aligned_rmse_m
-from canopy.vehicle_graph import SensorPorts, VehicleSettings, add_recorder, add_vehicle
+from actors.reconstruction.flight_data import TreeRef
+from canopy.vehicle_graph import (
+    SensorPorts,
+    VehicleSettings,
+    add_post_flight_count,
+    add_recorder,
+    add_vehicle,
+    run_post_flight,
+)
 from runtime import Actor, Graph, Input, SimClock, WallClock, derive_rng
 from runtime.bytelink import MemoryLink
 from sim.cameras import make_rig
@@ -324,9 +332,6 @@ def write_outputs(out: Path, summary: dict, parts: dict) -> None:
 def count_recorded_flight(log: str | Path, mission: Mission, echo=print) -> dict:
     """The vehicle's post-flight count of a recorded flight: the post-flight graph's reconstruction actor
     on the closed log (a child process at nice 19), outputs beside it (`LOG.count/`)."""
-    from actors.reconstruction.flight_data import TreeRef
-    from canopy.vehicle_graph import add_post_flight_count, run_post_flight
-
     g = Graph("post-flight")
     recon = add_post_flight_count(g, log, TreeRef.from_mission(mission))
     echo(f"counting from {log} at low priority")

@@ -27,14 +27,16 @@ from actors.flight_manager.manager import ManagerConfig
 from actors.mission import Mission
 from actors.planner.actor import PlannerActor
 from actors.planner.rappids import PlannerConfig
+from actors.reconstruction.flight_data import TreeRef
 from actors.recorder.actor import Recorder, connect_recorder
+from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING
+from actors.tracker.preview_actor import CountPreviewActor
 from runtime import Graph, GraphError, RestartPolicy, WallClock, s_to_ns
 from runtime.bytelink import ByteLink
 
 if TYPE_CHECKING:  # the count needs the recon extra (pycolmap); the vehicle graph imports it only to count
     from actors.reconstruction.actor import ReconstructionActor
     from actors.reconstruction.count import CountConfig
-    from actors.reconstruction.flight_data import TreeRef
 
 
 @dataclass(frozen=True)
@@ -175,7 +177,7 @@ def add_post_flight_count(
     """The post-flight graph's reconstruction actor, counting from the closed log `log_path` (outputs
     beside it unless `out_dir`); its final count goes to `count_to` and its events to `events_to`
     ("actor.port", e.g. the telemetry's)."""
-    from actors.reconstruction.actor import ReconstructionActor
+    from actors.reconstruction.actor import ReconstructionActor  # the recon extra: only when counting
 
     recon = graph.add(ReconstructionActor("reconstruction", log_path, trees, config, out_dir))
     if count_to:
@@ -197,9 +199,6 @@ def add_count_preview(
     """The in-flight count preview on the detector's stream ("actor.port" of detections, camera frames
     for their calibration, and the pose estimate), tracking as the post-flight count does; its
     `final: false` counts go to `count_to` (the telemetry's count input)."""
-    from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING
-    from actors.tracker.preview_actor import CountPreviewActor
-
     trunks = [(t.tree_id, t.trunk_xy_m) for t in trees]
     preview = graph.add(
         CountPreviewActor("preview", trunks, FRUIT_TRACKING, None, FRUIT_NESTED_SHARE, period_s)

@@ -12,13 +12,13 @@ import math
 import numpy as np
 import pymap3d
 import pytest
-from actors.flight_manager.actor import FlightManagerActor
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from actors.autopilot.actor import AutopilotLink
 from actors.autopilot.protocol import AutopilotConfig, CompanionProtocol
+from actors.flight_manager.actor import FlightManagerActor
 from actors.messages import SEVERITIES, PilotText
 from runtime import Actor, Graph, SimClock
 from runtime.bytelink import MemoryLink
