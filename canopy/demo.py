@@ -245,7 +245,7 @@ def publish_count(cfg: DemoConfig, counted: dict, stamp_ns: int) -> dict:
 def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tuple[dict, dict]:
     """Fly the study's mission over the demo orchard with every actor; records `out/flight.mcap`."""
     from actors.mission import Mission
-    from canopy.flight import FlightOptions, Scene, nominal_duration_s, run_flight, write_outputs
+    from canopy.sim_flight import FlightOptions, Scene, nominal_duration_s, run_flight, write_outputs
 
     mission = Mission.load(mission_path)
     log = out / "flight.mcap"

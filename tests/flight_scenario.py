@@ -2,7 +2,7 @@
 
 import functools
 
-from canopy.flight import FlightOptions, run_flight
+from canopy.sim_flight import FlightOptions, run_flight
 from sim.orchard_gen import OrchardLayout
 
 SHORT_ROW = dict(

@@ -9,7 +9,7 @@ flights are in test_flight_vio.py.
 import pytest
 from flight_scenario import SHORT_ROW, check, flight
 
-from canopy.flight import FlightOptions, run_flight
+from canopy.sim_flight import FlightOptions, run_flight
 
 pytestmark = pytest.mark.slow
 

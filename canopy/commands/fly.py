@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from canopy.flight import FlightOptions, count_recorded_flight, run_flight, write_outputs
+    from canopy.sim_flight import FlightOptions, count_recorded_flight, run_flight, write_outputs
 
     if args.rows < 2 and args.mission is None:
         raise UsageError("--rows must be at least 2: the default mission flies down the gap between rows")
