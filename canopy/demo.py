@@ -10,8 +10,9 @@ Stages, each timed (wall and CPU) and shown with a progress bar:
    rendered as RGB streams and everything recorded to ``flight.mcap``; with ``mqtt`` the flight's
    telemetry goes to a broker;
 4. count: from the log alone (frames, odometry, camera config, the mission's trees): detector,
-   ByteTrack, COLMAP, DBSCAN, trees. The orchard's fruit table is used only afterwards, to score:
-   the ground truth is every fruit the renderer labelled visible in at least 3 recorded frames;
+   ByteTrack, COLMAP, DBSCAN, trees. The simulation's truth (``truth.json``: the fruit table, each
+   frame's fruit truth, the true poses) is used only afterwards, by the fair scorer: the fruit that must
+   be counted, those that may be either way, the band between, and why each error happened;
 5. report: ``summary.json``, ``paths.png``, ``landmarks.png``, ``count_vs_truth.png``, ``heights.png``
    and a self-contained ``report.html`` showing them.
 """
@@ -250,9 +251,10 @@ def publish_count(cfg: DemoConfig, counted: dict, stamp_ns: int) -> dict:
 
 
 def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tuple[dict, dict]:
-    """Fly the study's mission over the demo orchard with every actor; records `out/flight.mcap`."""
+    """Fly the study's mission over the demo orchard with every actor; records `out/flight.mcap` and its
+    truth, `out/truth.json`."""
     from actors.mission import Mission
-    from canopy.flight import FlightOptions, Scene, nominal_duration_s, run_flight, write_outputs
+    from canopy.flight import FlightOptions, Scene, nominal_duration_s, run_flight, write_outputs, write_truth
 
     mission = Mission.load(mission_path)
     log = out / "flight.mcap"
@@ -300,15 +302,8 @@ def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tu
         }
     write_outputs(out / "flight", summary, parts)
     shutil.copyfile(out / "flight" / "paths.png", out / "paths.png")
+    write_truth(log, orchard, out / "truth.json")
     return summary, parts
-
-
-def log_fruit_truth(log: Path) -> list:
-    """The renderer's FruitTruth messages recorded beside the frames (simulation only; never counted)."""
-    from actors.messages import FruitTruth
-    from actors.recorder.reader import read_log
-
-    return [m for _, m in read_log(log) if isinstance(m, FruitTruth)]
 
 
 def ideal_detections(frame_truth: list) -> dict:
@@ -370,18 +365,30 @@ def _model_detector(cfg: DemoConfig, config, info: dict[str, Any]) -> Callable:
     return yolo.detect
 
 
+def load_truth(out: Path):
+    """The flight's simulation truth (`out/truth.json`, written by `fly`)."""
+    from actors.reconstruction.flight_dir import load_flight_truth
+
+    truth = load_flight_truth(out / "truth.json")
+    if truth is None:
+        raise DemoError(f"{out}/truth.json: missing (the flight stage writes it)")
+    return truth
+
+
 def count(
-    cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None, count_dir: str = "count"
+    cfg: DemoConfig, truth, mission_path: Path, out: Path, bar=None, count_dir: str = "count"
 ) -> tuple[dict, dict]:
-    """Count from the log alone into `out/count_dir`; then score against the orchard's truth, which
-    counting never saw. Returns count.json's content and the arrays for the plots."""
+    """Count from the log alone into `out/count_dir`; then score against the flight's truth (`truth`,
+    from `load_truth`), which counting never saw. Returns count.json's content and the arrays for the
+    plots."""
     import pycolmap
 
+    from actors.mission import Mission
     from actors.reconstruction.count import CountConfig, count_flight
-    from actors.reconstruction.flight import trees_from_mission
-    from actors.reconstruction.flight_dir import load_flight_log, truth_to_dict
+    from actors.reconstruction.flight import TreeRef
+    from actors.reconstruction.flight_dir import load_flight_log
     from actors.reconstruction.outputs import write_outputs
-    from actors.reconstruction.score import FruitTable, score, visible_truth
+    from canopy.scoring import depth_for, must_fruit, score_count
     from sim.species import get_species
 
     pycolmap.logging.minloglevel = 2
@@ -395,10 +402,10 @@ def count(
         bar.update(tasks[stage], completed=done)
 
     log = out / "flight.mcap"
+    mission = Mission.load(mission_path)
     t0 = time.perf_counter()
     progress("reading the log", 0, 1)
-    flight = load_flight_log(log, trees_from_mission(mission_path))
-    frame_truth = log_fruit_truth(log)  # for the ideal detector and for scoring only
+    flight = load_flight_log(log, TreeRef.from_mission(mission))
     progress("reading the log", 1, 1)
     read_s = time.perf_counter() - t0
     if not flight.frames:
@@ -410,7 +417,7 @@ def count(
     detect = None
     if cfg.detector == "ideal":
         t1 = time.perf_counter()
-        flight.detections = ideal_detections(frame_truth)
+        flight.detections = ideal_detections(truth.frames)
         timings["detector"] = time.perf_counter() - t1
         detector["model"] = "the renderer's fruit boxes (FruitTruth), score 0.9"
     else:
@@ -418,24 +425,22 @@ def count(
 
     result = count_flight(flight, config, detect, progress)
     result.timings_s = {**timings, **result.timings_s}
-    detector.update(detection_quality(result.detections, frame_truth))
+    detector.update(detection_quality(result.detections, truth.frames))
 
-    # Scoring, after the count: the orchard's fruit table and the recorded fruit truth.
-    table = FruitTable(orchard.fruit_id, orchard.fruit_center, orchard.fruit_radius, orchard.fruit_tree)
-    (out / "truth.json").write_text(json.dumps(truth_to_dict(table, frame_truth)))
-    gt_ids = visible_truth([ft.fruit_ids for ft in frame_truth], min_frames=3)
-    scored = score(result.fruit_xyz, result.fruit_tree, table, gt_ids)
-    extra = {"flight": str(log), "detector": detector, "fruit_radius_m": radius, **scored}
+    # Scoring, after the count, against the truth counting never saw.
+    depth = depth_for(mission)
+    scored = score_count(result, truth, depth, flight.odometry, [t.tree_id for t in flight.trees])
+    extra = {"flight": str(log), "detector": detector, "fruit_radius_m": radius, "score": scored}
     paths = write_outputs(result, out / count_dir, flight, extra)
     summary = json.loads(paths["count"].read_text())
-    truth = np.isin(table.fruit_id, gt_ids)
+    must = must_fruit(truth, depth)
     plot = dict(
         fruit_xyz=result.fruit_xyz,
         fruit_tree=result.fruit_tree,
         landmarks=result.landmarks.xyz,
         cameras=result.camera_centres,
-        truth_xyz=table.center_m[truth],
-        truth_tree=table.tree_id[truth],
+        truth_xyz=truth.table.center_m[must],
+        truth_tree=truth.table.tree_id[must],
         trees=[(t.tree_id, t.trunk_xy_m) for t in flight.trees],
     )
     return summary, plot
@@ -468,7 +473,7 @@ def plot_landmarks(plot: dict, summary: dict, path: Path) -> None:
             ax.plot(cams[:, 0], cams[:, j], ".", ms=2, c="0.6", label="camera positions (estimated)")
         if len(tx):
             ax.scatter(tx[:, 0], tx[:, j], s=46, facecolors="none", edgecolors="k", lw=0.7,
-                       label=f"ground truth ({len(tx)}: seen in >= 3 frames)")  # fmt: skip
+                       label=f"must be counted ({len(tx)}: clearly seen)")  # fmt: skip
         if len(lm):
             ax.scatter(lm[:, 0], lm[:, j], s=3, c="0.35", marker=".", label=f"landmarks ({len(lm)})")
         if len(fx):
@@ -487,12 +492,13 @@ def plot_landmarks(plot: dict, summary: dict, path: Path) -> None:
         ax.set_aspect("equal")
     top.legend(loc="upper right", fontsize=7, framealpha=0.9)
     side.set_xlabel("x along the rows (m)")
-    err = summary.get("error_pct")
     kind = (summary.get("detector") or {}).get("kind", "model")
+    sc = summary.get("score") or {}
+    world = sc.get("world", {})
     fig.suptitle(
-        f"fruit map ({kind} detector): {summary['count']} counted vs {summary.get('ground_truth')} true"
-        + (f" ({err:+.1f}%)" if err is not None else "")
-        + f", precision {summary.get('precision', 0):.2f}, recall {summary.get('recall', 0):.2f}",
+        f"fruit map ({kind} detector): {summary['count']} counted, band [{sc.get('must')}, "
+        f"{sc.get('must', 0) + sc.get('either_way', 0)}]; as drawn (world frame) precision "
+        f"{world.get('precision', 0):.2f}, recall {world.get('recall', 0):.2f}",
         fontsize=11,
     )
     fig.tight_layout(rect=(0, 0, 1, 0.97))
@@ -500,11 +506,13 @@ def plot_landmarks(plot: dict, summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_count_vs_truth(
-    summary: dict, path: Path, fruit_per_tree: dict[str, int] | None = None, ideal: dict | None = None
-) -> None:
-    """Per tree: ground truth (seen in >= 3 frames), counted, counted with ideal boxes, and, faint, all
-    the fruit the tree bears."""
+def _by_tree(score: dict, key: str) -> dict[int, int]:
+    return {int(p["tree"]): int(p[key]) for p in score.get("per_tree", [])}
+
+
+def plot_count_vs_truth(summary: dict, path: Path, ideal: dict | None = None) -> None:
+    """Per tree: the band (must to must + either way), the count with the detector and with ideal boxes,
+    and, faint, all the fruit the tree bears."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -512,31 +520,33 @@ def plot_count_vs_truth(
 
     ideal = ideal if ideal and "error" not in ideal else None
     kind = (summary.get("detector") or {}).get("kind", "model")
-    series = [
-        ("ground truth (seen in >= 3 frames)", summary.get("ground_truth_per_tree", {}), "tab:green"),
-        (f"counted ({kind} detector)", summary.get("per_tree", {}), "tab:blue"),
-    ]
+    sc = summary.get("score") or {}
+    must, either, on_tree = _by_tree(sc, "must"), _by_tree(sc, "either_way"), _by_tree(sc, "fruit_on_tree")
+    series = [(f"counted ({kind} detector)", _by_tree(sc, "count"), "tab:blue")]
     if ideal:
-        series.append(("counted (ideal detector: renderer boxes)", ideal.get("per_tree", {}), "tab:orange"))
-    trees = sorted({k for _, d, _ in series for k in d} | set(fruit_per_tree or {}), key=int)
+        series.append(
+            ("counted (ideal detector: renderer boxes)", _by_tree(ideal["score"], "count"), "tab:orange")
+        )
+    trees = sorted(must)
     x = np.arange(len(trees))
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(trees) + 3), 4.8))
-    if fruit_per_tree:
-        ax.bar(x, [fruit_per_tree.get(t, 0) for t in trees], 0.86, color="0.92", edgecolor="0.75",
-               label="fruit on the tree (all, most hidden)")  # fmt: skip
-    w = 0.8 / len(series)
+    ax.bar(x, [on_tree[t] for t in trees], 0.9, color="0.94", edgecolor="0.8",
+           label="fruit on the tree (all, most hidden)")  # fmt: skip
+    ax.bar(x, [either[t] for t in trees], 0.9, bottom=[must[t] for t in trees], color="tab:green", alpha=0.3,
+           edgecolor="tab:green", label="band: must to must + either way (a right count)")  # fmt: skip
+    ax.hlines([must[t] for t in trees], x - 0.45, x + 0.45, colors="tab:green", lw=2)
+    w = 0.6 / len(series)
     for i, (label, d, colour) in enumerate(series):
-        bars = ax.bar(x + (i - (len(series) - 1) / 2) * w, [d.get(t, 0) for t in trees], w * 0.95,
+        bars = ax.bar(x + (i - (len(series) - 1) / 2) * w, [d.get(t, 0) for t in trees], w * 0.9,
                       color=colour, label=label)  # fmt: skip
         ax.bar_label(bars, fontsize=7)
-    ax.set_xticks(x, [("no tree" if t == "-1" else f"tree {t}") for t in trees])
+    ax.set_xticks(x, [f"tree {t}" for t in trees])
     ax.set_ylabel("fruit")
-    err = summary.get("error_pct")
-    title = f"count {summary['count']} vs ground truth {summary.get('ground_truth')}"
-    title += f" ({err:+.1f}%)" if err is not None else ""
+    top = sc.get("must", 0) + sc.get("either_way", 0)
+    title = f"count {summary['count']}, band [{sc.get('must')}, {top}]"
+    title += f", {sc.get('trees_in_band')} of {sc.get('trees')} trees in band"
     if ideal:
-        e2 = ideal.get("error_pct")
-        title += f"; ideal detector {ideal['count']}" + (f" ({e2:+.1f}%)" if e2 is not None else "")
+        title += f"; ideal detector {ideal['count']}, {ideal['score']['trees_in_band']} trees in band"
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, loc="upper right")
     ax.grid(axis="y", alpha=0.3)
@@ -552,23 +562,23 @@ _FLIGHT_KEYS = (
     "trace_digest", "wall_s", "realtime_factor",
 )  # fmt: skip
 _COUNT_KEYS = (
-    "count", "per_tree", "ground_truth", "ground_truth_per_tree", "error_pct", "matched", "precision",
-    "recall", "tree_accuracy", "position_error_m_median", "frames", "landmarks", "detector", "timings_s",
-    "fruit_radius_m",
+    "count", "per_tree", "score", "frames", "landmarks", "detector", "timings_s", "fruit_radius_m",
 )  # fmt: skip
 PLOTS = {
     "paths.png": "Planned (dashed), flown (blue, the simulator's truth) and estimated (red, what the "
     "vehicle flew on) paths, top and side views. Green discs are the trees from the mission file.",
     "landmarks.png": "The fruit map counting built from the log: COLMAP landmarks (grey dots) merged by "
-    "DBSCAN into fruit (coloured by the tree they were assigned to), beside the ground truth (black rings: "
-    "fruit labelled visible in at least 3 frames). Top and side views.",
+    "DBSCAN into fruit (coloured by the tree they were assigned to), beside the fruit that must be counted "
+    "(black rings: half the fruit or more in view, large enough and within the depth of view, in at least 3 "
+    "frames). Top and side views, in the world frame (before the alignment the aligned score uses).",
     "landmarks_ideal.png": "The same map from the same log, tracker, triangulation and clustering, with "
     "ideal boxes (the renderer's fruit truth) in place of the detector: what counting does when detection "
     "is perfect. Offsets from the rings are the estimator's pose error carried into the map.",
-    "count_vs_truth.png": "Count per tree against the ground truth per tree (fruit labelled visible in at "
-    "least 3 recorded frames), with the detector and, as a reference, with ideal boxes from the renderer "
-    "through the same tracker, triangulation and clustering; the faint bar is every fruit the tree bears, "
-    "most of which no camera on this path can see.",
+    "count_vs_truth.png": "Count per tree against its band (green: from the fruit that must be counted to "
+    "those plus the fruit only glimpsed, which may be counted either way; a count in the band is right), "
+    "with the detector and, as a reference, with ideal boxes from the renderer through the same tracker, "
+    "triangulation and clustering; the faint bar is every fruit the tree bears, most of which no camera on "
+    "this path can see.",
     "heights.png": "The heights study: the fraction of the block's fruit seen against flight height, per "
     "rig (mean and spread over blocks); the star marks each rig's best height. The best rig and height "
     "were flown.",
@@ -583,6 +593,59 @@ def _fmt(v: Any, unit: str = "", digits: int = 3) -> str:
     if isinstance(v, float):
         return f"{v:.{digits}g}{unit}"
     return f"{v}{unit}"
+
+
+def _count_cell(c: dict) -> str:
+    """A count against its band, with both scores."""
+    sc = c.get("score") or {}
+    if not sc:
+        return f"<b>{c.get('count')}</b> fruit (not scored)"
+    must, either = sc["must"], sc["either_way"]
+    w, a = sc["world"], sc["aligned"]
+    return (
+        f"<b>{c.get('count')}</b> fruit; band [{must}, {must + either}] (must {must}, either way {either}): "
+        f"<b>{'in' if sc['in_band'] else 'outside'}</b>; {sc['trees_in_band']} of {sc['trees']} trees in "
+        f"band; aligned precision {_fmt(a['precision'])}, recall {_fmt(a['recall'])} (ATE after the "
+        f"alignment {_fmt(a.get('ate_rmse_m'), ' m')}); world precision {_fmt(w['precision'])}, recall "
+        f"{_fmt(w['recall'])}; {sc['fruit_on_trees']} fruit on the trees"
+    )
+
+
+def _score_tables(count: dict, ideal: dict | None) -> str:
+    """The error breakdown (cause -> number, after the alignment) and the band per tree, as HTML tables."""
+    scored = [(label, c["score"]) for label, c in (("detector", count), ("ideal boxes", ideal))
+              if c and "score" in c]  # fmt: skip
+    if not scored:
+        return ""
+    head = "".join(f"<th>{html.escape(label)}</th>" for label, _ in scored)
+    first = scored[0][1]["errors"]
+    rows = [f"<tr><th>missed must fruit: {c.replace('_', ' ')}</th>"
+            + "".join(f"<td>{s['errors']['missed_must'][c]}</td>" for _, s in scored) + "</tr>"
+            for c in first["missed_must"]]  # fmt: skip
+    rows += [f"<tr><th>extra estimate: {c.replace('_', ' ')}</th>"
+             + "".join(f"<td>{s['errors']['unmatched_estimates'][c]}</td>" for _, s in scored) + "</tr>"
+             for c in first["unmatched_estimates"]]  # fmt: skip
+    rows.append("<tr><th>counted on the wrong tree</th>"
+                + "".join(f"<td>{s['errors']['wrong_tree']}</td>" for _, s in scored) + "</tr>")  # fmt: skip
+    errors = (
+        "<h2>Why each error happened (after the trajectory alignment)</h2>"
+        f'<table id="errors"><tr><th>cause</th>{head}</tr>{"".join(rows)}</table>'
+    )
+    others = [_by_tree(sc, "count") for _, sc in scored[1:]]
+    per_tree = []
+    for p in scored[0][1]["per_tree"]:
+        cells = [p["tree"], p["must"], p["must"] + p["either_way"], p["count"]]
+        cells += [o.get(p["tree"], 0) for o in others]
+        cells += [p["fruit_on_tree"], "yes" if p["in_band"] else "no"]
+        per_tree.append("<tr>" + "".join(f"<td>{v}</td>" for v in cells) + "</tr>")
+    extra_head = "".join(f"<th>counted ({html.escape(label)})</th>" for label, _ in scored[1:])
+    band = (
+        "<h2>The band per tree</h2>"
+        '<table id="band"><tr><th>tree</th><th>must</th><th>must + either way</th>'
+        f"<th>counted ({html.escape(scored[0][0])})</th>{extra_head}<th>fruit on the tree</th>"
+        f"<th>in band</th></tr>{''.join(per_tree)}</table>"
+    )
+    return errors + band
 
 
 def write_report(out: Path, summary: dict) -> Path:
@@ -613,10 +676,7 @@ def write_report(out: Path, summary: dict) -> Path:
         if "error" in c:
             rows.append((label, f"FAILED: {html.escape(c['error'])}"))
             continue
-        rows.append((label, f"<b>{c.get('count')}</b> fruit vs ground truth <b>{c.get('ground_truth')}</b> "
-                            f"({_fmt(c.get('error_pct'), '%')}); precision {_fmt(c.get('precision'))}, "
-                            f"recall {_fmt(c.get('recall'))}; tree right for "
-                            f"{_fmt(c.get('tree_accuracy'))} of matched fruit"))  # fmt: skip
+        rows.append((label, _count_cell(c)))
     t = summary["timings_s"]
     stages = ", ".join(f"{k} {v['wall_s']:.0f} s" for k, v in t["stages"].items())
     total = t["total"]
@@ -631,6 +691,7 @@ def write_report(out: Path, summary: dict) -> Path:
                 f"<figcaption><b>{name}</b>: {html.escape(caption)}</figcaption></figure>"
             )
     table = "\n".join(f"<tr><th>{k}</th><td>{v}</td></tr>" for k, v in rows)
+    breakdown = _score_tables(ct, summary.get("count_ideal"))
     doc = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Canopy demo report</title>
 <style>
@@ -646,6 +707,7 @@ figcaption {{ font-size: 0.9em; color: #444; }}
 The count used only the flight log (frames, odometry, camera config, the mission's trees);
 the orchard's fruit table was used afterwards, to score it.</p>
 <table>{table}</table>
+{breakdown}
 {"".join(figures)}
 <p>Files: summary.json, flight.mcap (open it in Foxglove), study/ (heights study and mission.json),
 flight/ (flight summary), count/ (count.json, fruit.csv, landmarks.ply, model/ for the COLMAP GUI),
@@ -721,9 +783,10 @@ def run_demo(cfg: DemoConfig, out: Path, console=None) -> dict:
 
         plot, plot_ideal = None, None
         mission = Path(study["mission"])
+        truth = load_truth(out)
         with times.stage("count"):
             try:
-                counted, plot = count(cfg, orchard, mission, out, bar)
+                counted, plot = count(cfg, truth, mission, out, bar)
                 summary["count"] = {k: counted.get(k) for k in _COUNT_KEYS}
                 if cfg.mqtt:
                     stamp = int(round(flight["duration_s"] * 1e9))
@@ -735,7 +798,7 @@ def run_demo(cfg: DemoConfig, out: Path, console=None) -> dict:
             with times.stage("count_ideal"):
                 try:
                     ideal_cfg = replace(cfg, detector="ideal")
-                    ideal, plot_ideal = count(ideal_cfg, orchard, mission, out, bar, "count_ideal")
+                    ideal, plot_ideal = count(ideal_cfg, truth, mission, out, bar, "count_ideal")
                     summary["count_ideal"] = {k: ideal.get(k) for k in _COUNT_KEYS}
                 except (CountError, DemoError, ValueError, RuntimeError) as exc:
                     summary["count_ideal"] = {"error": f"{type(exc).__name__}: {exc}"}
@@ -747,12 +810,7 @@ def run_demo(cfg: DemoConfig, out: Path, console=None) -> dict:
                 plot_landmarks(plot_ideal, summary["count_ideal"], out / "landmarks_ideal.png")
             if plot is not None:
                 plot_landmarks(plot, summary["count"], out / "landmarks.png")
-                fruit_per_tree: dict[str, int] = {}
-                for t in orchard.fruit_tree:
-                    fruit_per_tree[str(int(t))] = fruit_per_tree.get(str(int(t)), 0) + 1
-                plot_count_vs_truth(
-                    summary["count"], out / "count_vs_truth.png", fruit_per_tree, summary.get("count_ideal")
-                )
+                plot_count_vs_truth(summary["count"], out / "count_vs_truth.png", summary.get("count_ideal"))
             summary["plots"] = [p for p in PLOTS if (out / p).is_file()]
             summary["timings_s"] = {"stages": dict(times.stages), "total": times.total()}
             write_report(out, summary)

@@ -304,6 +304,20 @@ def run_flight(opts: FlightOptions, scene: Scene | None = None, extend=None) -> 
     return summary, parts
 
 
+def write_truth(log: str | Path, orchard: Orchard, path: str | Path) -> Path:
+    """truth.json for a recorded simulated flight: the orchard's fruit table, the renderer's fruit truth of
+    every recorded frame and the true poses, both read back from the log. For scoring only: counting
+    reads the log, never this."""
+    from actors.reconstruction.flight_dir import load_log_truth, truth_to_dict
+    from actors.reconstruction.score import FruitTable
+
+    frames, odometry = load_log_truth(log)
+    table = FruitTable(orchard.fruit_id, orchard.fruit_center, orchard.fruit_radius, orchard.fruit_tree)
+    path = Path(path)
+    path.write_text(json.dumps(truth_to_dict(table, frames, odometry)))
+    return path
+
+
 def write_outputs(out: Path, summary: dict, parts: dict) -> None:
     """summary.json and a plot of the planned, flown and estimated paths."""
     out.mkdir(parents=True, exist_ok=True)

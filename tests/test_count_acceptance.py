@@ -62,9 +62,17 @@ def test_canopy_count_cli_with_and_without_the_fruit_table(small_flight, tmp_pat
     out = tmp_path / "count"
     assert main(["count", str(flight_dir), "--out", str(out), "--fruit-radius-m", "0.04"]) == 0
     got = json.loads((out / "count.json").read_text())
-    assert got["count"] == 12 and got["ground_truth"] == 12 and got["error_pct"] == 0.0
-    assert got["precision"] == 1.0 and got["recall"] == 1.0 and got["per_tree"] == {"0": 12}
-    assert "precision 1.000, recall 1.000" in capsys.readouterr().out
+    assert got["count"] == 12 and got["per_tree"] == {"0": 12}
+    sc = got["score"]  # the fair score: no true poses in this truth.json, so aligned is the world frame
+    assert sc["must"] <= 12 <= sc["must"] + sc["either_way"] and sc["fruit_on_trees"] == 12
+    assert sc["trees"] == 1 and sc["trees_in_band"] == 1 and sc["per_tree"][0]["fruit_on_tree"] == 12
+    for frame in ("world", "aligned"):
+        assert sc[frame]["precision"] == 1.0 and sc[frame]["recall"] == 1.0
+    assert sc["aligned"]["trajectory_pairs"] == 0 and not sc["errors"]["missed"] and not sc["errors"]["extra"]
+    assert "ground_truth" not in got and "error_pct" not in got  # one scorer
+    line = capsys.readouterr().out
+    assert f"must {sc['must']}, either way {sc['either_way']}: 12 is in the band" in line
+    assert "aligned precision 1.000, recall 1.000" in line
     model = pycolmap.Reconstruction(str(out / "model"))  # a COLMAP model folder the GUI can open
     assert model.num_points3D() == got["landmarks"] and model.num_reg_images() > 50
     assert (out / "landmarks.ply").read_bytes().startswith(b"ply")
@@ -76,7 +84,7 @@ def test_canopy_count_cli_with_and_without_the_fruit_table(small_flight, tmp_pat
     out2 = tmp_path / "count2"
     assert main(["count", str(flight_dir), "--out", str(out2)]) == 0
     got2 = json.loads((out2 / "count.json").read_text())
-    assert got2["count"] == 12 and "ground_truth" not in got2 and "precision" not in got2
+    assert got2["count"] == 12 and "score" not in got2
 
 
 def test_canopy_count_bad_input(tmp_path, capsys):

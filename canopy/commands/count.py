@@ -3,7 +3,9 @@
 Runs the detector (unless the flight recorded detections), ByteTrack, COLMAP triangulation with the
 recorded poses, DBSCAN and tree assignment; writes count.json, fruit.csv, landmarks.ply, model/
 (COLMAP) and top_view.png. In simulation, a truth file (truth.json in the flight directory, or
---truth) adds ground_truth, error_pct, precision and recall to count.json.
+--truth, as `canopy fly --record` and the demo write it) adds the fair score to count.json: the must and
+either-way fruit and the band between them, per tree and in total, precision and recall in the world
+frame and after aligning the trajectory, the cause of every error, and the fruit on each tree.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 
 from actors.detector.factory import FLIGHT_UPSCALE, UPSCALE_RANGE
 from canopy.errors import JobFailed, UsageError
+from canopy.scoring import DEFAULT_DEPTH_OF_VIEW_M
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, help="detector ONNX model (default models/fruit.onnx)")
     p.add_argument("--mission", type=Path, help="mission file (canopy.mission/1) for the tree positions")
     p.add_argument("--truth", type=Path, help="simulation truth (truth.json) to score against")
+    p.add_argument(
+        "--depth-of-view",
+        type=float,
+        metavar="M",
+        help="the cameras' depth of view for scoring (default: the mission's, else "
+        f"{DEFAULT_DEPTH_OF_VIEW_M:g} m, the simulated cameras')",
+    )
     p.add_argument("--fruit-radius-m", type=float, default=0.04, help="typical fruit radius (default 0.04 m)")
     p.add_argument(
         "--conf",
@@ -51,8 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _flight(args: argparse.Namespace):
     """The options checked, and the flight loaded with the mission's trees."""
-    from actors.mission import MissionError
-    from actors.reconstruction.flight import trees_from_mission
+    from actors.mission import Mission, MissionError
+    from actors.reconstruction.flight import TreeRef
     from actors.reconstruction.flight_dir import FlightFormatError, load_flight
 
     if not args.flight.exists():
@@ -64,14 +74,36 @@ def _flight(args: argparse.Namespace):
     lo, hi = UPSCALE_RANGE
     if not lo <= args.upscale <= hi:
         raise UsageError(f"--upscale {args.upscale}: expected a factor in [{lo:g}, {hi:g}]")
+    if args.depth_of_view is not None and not args.depth_of_view > 0:
+        raise UsageError(f"--depth-of-view must be > 0 m, got {args.depth_of_view}")
     try:
-        trees = trees_from_mission(args.mission) if args.mission else None
+        mission = Mission.load(args.mission) if args.mission else None
     except MissionError as exc:
         raise UsageError(f"--mission: {exc}") from None
     try:
-        return load_flight(args.flight, trees)
+        flight = load_flight(args.flight, TreeRef.from_mission(mission) if mission else None)
     except (FlightFormatError, ValueError) as exc:
         raise UsageError(str(exc)) from None
+    return flight, mission
+
+
+def _truth(args: argparse.Namespace):
+    """The simulation truth to score against (checked before counting), or None."""
+    from actors.reconstruction.flight_dir import FlightFormatError, load_flight_truth
+    from canopy.scoring import scorable
+
+    if args.truth is None and not args.flight.is_dir():
+        return None
+    try:
+        truth = load_flight_truth(args.truth if args.truth else args.flight)
+    except (FlightFormatError, KeyError, TypeError, ValueError) as exc:
+        raise UsageError(f"--truth: {exc}") from None
+    if args.truth and truth is None:
+        raise UsageError(f"--truth {args.truth} does not exist")
+    why = None if truth is None else scorable(truth)
+    if why:
+        raise UsageError(f"--truth {args.truth or args.flight}: {why}")
+    return truth
 
 
 def _detector(args: argparse.Namespace, flight, config):
@@ -116,38 +148,28 @@ def main(args: argparse.Namespace) -> int:
     import pycolmap
 
     from actors.reconstruction.count import CountConfig
-    from actors.reconstruction.flight_dir import load_truth
     from actors.reconstruction.outputs import write_outputs
-    from actors.reconstruction.score import score, visible_truth
+    from canopy.scoring import band_line, depth_for, score_count
 
     if getattr(args, "verbose", 0) < 2:  # COLMAP's own log lines only with -vv
         pycolmap.logging.minloglevel = 2
-    flight = _flight(args)
+    flight, mission = _flight(args)
+    truth = _truth(args)
     config = CountConfig(fruit_radius_m=args.fruit_radius_m)
     result = _count(flight, config, _detector(args, flight, config), args.out / "colmap")
 
-    extra = {"flight": str(args.flight)}
-    truth = (
-        load_truth(args.truth if args.truth else args.flight)
-        if (args.truth or args.flight.is_dir())
-        else None
-    )
-    if args.truth and truth is None:
-        raise UsageError(f"truth file {args.truth} does not exist")
+    extra: dict = {"flight": str(args.flight)}
     if truth is not None:
-        table, frame_ids = truth
-        gt_ids = visible_truth(frame_ids, min_frames=3)
-        extra.update(score(result.fruit_xyz, result.fruit_tree, table, gt_ids))
+        depth = depth_for(mission, args.depth_of_view)
+        trees = [t.tree_id for t in flight.trees]
+        extra["score"] = score_count(result, truth, depth, flight.odometry, trees)
     paths = write_outputs(result, args.out, flight, extra)
     summary = json.loads(paths["count"].read_text())
     line = f"{summary['count']} fruit on {len(flight.trees)} trees from {summary['frames']} frames"
     if summary["stats"].get("glimpsed_not_counted"):
         line += f" ({summary['stats']['glimpsed_not_counted']} more only glimpsed, not counted)"
-    if truth is not None:
-        line += (
-            f"; ground truth {summary['ground_truth']} (error {summary['error_pct']:+.1f}%, "
-            f"precision {summary['precision']:.3f}, recall {summary['recall']:.3f})"
-        )
     print(line)
+    if truth is not None:
+        print(band_line(extra["score"]))
     print(f"wrote {args.out}/count.json, fruit.csv, landmarks.ply, model/, top_view.png")
     return 0

@@ -49,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from canopy.demo import DemoConfig, run_demo
+    from canopy.scoring import band_line
     from sim.species import SPECIES
 
     if args.species not in SPECIES:
@@ -81,13 +82,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}/report.html, summary.json and plots")
     print(f"took {t['wall_s']:.0f} s ({t['cpu_s']:.0f} s CPU)")
     if "error" not in ct:
-        err = ct.get("error_pct")
-        print(
-            f"count {ct['count']} vs ground truth {ct['ground_truth']}"
-            + (f" ({err:+.1f}%)" if err is not None else "")
-            + f", precision {ct['precision']:.2f}, recall {ct['recall']:.2f}"
-            + f" ({ct['detector']['kind']} detector)"
-        )
+        print(f"count {ct['count']} ({ct['detector']['kind']} detector): {band_line(ct['score'])}")
     if fl["collided"]:
         raise JobFailed("the flight collided (see paths.png and flight/summary.json)")
     if "error" in ct:

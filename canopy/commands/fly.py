@@ -16,7 +16,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Build an orchard, take or compute a mission (a straight line down the first row gap at "
         "--height), and fly it in the simulator: rendered sensors, the estimator, the RAPPIDS-style planner, "
         "the controller, the flight manager, and the autopilot link talking MAVLink to the simulated flight "
-        "controller. Writes DIR/summary.json and DIR/paths.png; exits 1 on a collision.",
+        "controller. Writes DIR/summary.json and DIR/paths.png; exits 1 on a collision. With --record, also "
+        "DIR/flight.mcap and DIR/truth.json (the simulation's fruit table, each frame's fruit truth and the "
+        "true poses), so that `canopy count DIR/flight.mcap --truth DIR/truth.json --mission MISSION` counts "
+        "and scores the flight.",
     )
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     p.add_argument("--seed", type=int, default=0)
@@ -31,13 +34,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--estimator", default="vio", choices=["vio", "truth"], help="state estimate source")
     p.add_argument("--rgb", action="store_true", help="render the RGB camera too (needed for counting)")
-    p.add_argument("--record", action="store_true", help="record the flight to DIR/flight.mcap")
+    p.add_argument(
+        "--record",
+        action="store_true",
+        help="record the flight to DIR/flight.mcap, and its simulation truth to DIR/truth.json",
+    )
     p.add_argument("--realtime", action="store_true", help="wall clock instead of the simulated clock")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    from canopy.flight import FlightOptions, run_flight, write_outputs
+    from canopy.flight import FlightOptions, run_flight, write_outputs, write_truth
 
     if args.rows < 2 and args.mission is None:
         raise UsageError("--rows must be at least 2: the default mission flies down the gap between rows")
@@ -65,6 +72,8 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     write_outputs(args.out, summary, parts)
+    if args.record:  # the truth even of a flight that failed: its log can still be counted and scored
+        write_truth(args.out / "flight.mcap", parts["scene"].orchard, args.out / "truth.json")
     keys = (
         "collided",
         "mission_complete",

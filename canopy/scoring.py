@@ -1,0 +1,75 @@
+"""Simulation only: a count scored against its flight's truth by the fair scorer, for count.json.
+
+`canopy count --truth`, the demo and `canopy eval count` all score through `score_count`, so the `score`
+section of count.json means the same wherever it was written.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from actors.reconstruction.score import (
+    MUST,
+    FlightTruth,
+    PipelineTrace,
+    depth_of_view,
+    fruit_levels,
+    score_flight,
+)
+
+DEFAULT_DEPTH_OF_VIEW_M = 5.0  # the simulated cameras' default depth of view (sim.cameras.Camera)
+
+
+def scorable(truth: FlightTruth) -> str | None:
+    """Why `truth` cannot be scored (recorded before the renderer kept every fruit's visible share), or
+    None when it can."""
+    for ft in truth.frames:
+        if ft.visible_ids is None or ft.visible_share is None or ft.disc_px is None or ft.range_m is None:
+            return (
+                f"its frame at {ft.stamp_ns} ns ({ft.camera}) has no visible shares: it was recorded before "
+                "the renderer kept them; record the flight again"
+            )
+    return None
+
+
+def depth_for(mission, default_m: float | None = None) -> float | dict[str, float]:
+    """The cameras' depth of view for scoring: the mission's, else `default_m` (else the simulator's)."""
+    if mission is not None:
+        return depth_of_view(mission)
+    return float(default_m if default_m is not None else DEFAULT_DEPTH_OF_VIEW_M)
+
+
+def score_count(result, truth: FlightTruth, max_depth_m, odometry_est, tree_ids) -> dict:
+    """The fair score of a `CountResult`: levels, band, world and aligned matching, each error's cause.
+
+    `odometry_est`: the poses counting used (the flight's); with the truth's own poses the map is also
+    scored after the trajectory alignment. `tree_ids`: the mission's trees.
+    """
+    trace = PipelineTrace.from_count(result) if result.tracks else None
+    return score_flight(
+        result.fruit_xyz,
+        result.fruit_tree,
+        truth.frames,
+        truth.table,
+        max_depth_m,
+        odometry_est,
+        truth.odometry,
+        trace,
+        list(tree_ids),
+    )
+
+
+def must_fruit(truth: FlightTruth, max_depth_m) -> np.ndarray:
+    """Rows of the truth's fruit table that must be counted (for plots)."""
+    return np.flatnonzero(fruit_levels(truth.frames, truth.table, max_depth_m) == MUST)
+
+
+def band_line(score: dict) -> str:
+    """One line: the count against its band, and the aligned precision and recall."""
+    must, either, n = score["must"], score["either_way"], score["count"]
+    a = score["aligned"]
+    return (
+        f"must {must}, either way {either}: {n} is {'in' if score['in_band'] else 'outside'} the band "
+        f"[{must}, {must + either}]; {score['trees_in_band']} of {score['trees']} trees in band; "
+        f"aligned precision {a['precision']:.3f}, recall {a['recall']:.3f}"
+    )
