@@ -151,12 +151,14 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
     return keep_fruit(orch, orch.fruit_id[sorted(chosen)])
 
 
-def row_of_five_flight(seed: int, width: int, height: int, step_m: float, render_images: bool = False):
-    """The counting acceptance's scene (b): a row of 5 orange trees, the out-bound pass through the canopy
-    beside them."""
+def row_of_five_flight(
+    seed: int, width: int, height: int, step_m: float, render_images: bool = False, trees: int = 5
+):
+    """The counting acceptance's scene (b): a row of 5 orange trees (or `trees`), the out-bound pass
+    through the canopy beside them."""
     orch = build_orchard(
-        1, 5, tree_spacing_m=2.6, species="orange", seed=seed, jitter_m=0.2, height_m=2.5, trunk_height_m=0.6,
-        fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
+        1, trees, tree_spacing_m=2.6, species="orange", seed=seed, jitter_m=0.2, height_m=2.5,
+        trunk_height_m=0.6, fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
     )  # fmt: skip
     xs = [t.trunk_xy[0] for t in orch.trees]
     pts, yaw = side_passes((min(xs) - 1.0, max(xs) + 1.0), 0.0, 1.8, 1.4, step_m)

@@ -132,13 +132,19 @@ def test_flight_is_safe_and_complete(demo):
 def test_count_is_sane_and_only_from_the_log(demo, tmp_path):
     _, out, summary, _, _ = demo
     ct, ideal = summary["count"], summary["count_ideal"]
-    assert "error" not in ct and "error" not in ideal and ct["ground_truth"] > 0
-    assert ideal["ground_truth"] == ct["ground_truth"]
-    # The pipeline on perfect boxes: close to the truth. The detector's own count is reported as it is.
-    assert 0.6 * ideal["ground_truth"] <= ideal["count"] <= 1.4 * ideal["ground_truth"], ideal
-    # (One to one within 2 fruit radii: the VIO's pose error moves the map, so this is the weaker check.)
-    assert ideal["matched"] > 0.2 * ideal["ground_truth"] and ideal["tree_accuracy"] >= 0.8
-    assert 0 <= ct["count"] <= 1.5 * ct["ground_truth"] and sum(ct["per_tree"].values()) == ct["count"]
+    assert "error" not in ct and "error" not in ideal
+    sc, si = ct["score"], ideal["score"]
+    assert sc["must"] > 0 and (si["must"], si["either_way"]) == (sc["must"], sc["either_way"])
+    assert sc["fruit_on_trees"] == summary["orchard"]["fruit"] >= sc["must"] + sc["either_way"]
+    # the demo's log holds the true poses, so the map is also scored after the trajectory alignment
+    assert sc["aligned"]["trajectory_pairs"] > 100
+    assert sc["aligned"]["ate_rmse_m"] <= sc["world"]["ate_rmse_m"]
+    # The pipeline on perfect boxes: close to the band. The detector's own count is reported as it is.
+    assert 0.6 * si["must"] <= ideal["count"] <= 1.4 * (si["must"] + si["either_way"]), si
+    matched = si["aligned"]["matched_must"] + si["aligned"]["matched_either_way"]
+    assert si["aligned"]["matched_must"] > 0.2 * si["must"] and si["errors"]["wrong_tree"] <= 0.2 * matched
+    assert 0 <= ct["count"] <= 1.5 * (sc["must"] + sc["either_way"])
+    assert sum(ct["per_tree"].values()) == ct["count"]
     assert ct["detector"]["kind"] == "model" and ct["detector"]["truth_boxes_per_frame"] > 0
     # The same count from the log and the mission alone, by the count command (no orchard anywhere).
     again = tmp_path / "again"
@@ -154,7 +160,7 @@ def test_count_is_sane_and_only_from_the_log(demo, tmp_path):
     assert main(args) == 0
     got = json.loads((again / "count.json").read_text())
     assert got["count"] == ct["count"] and got["per_tree"] == ct["per_tree"]
-    assert got["ground_truth"] == ct["ground_truth"] and got["precision"] == ct["precision"]
+    assert got["score"] == ct["score"]  # one scorer: the same truth, poses and depth of view
 
 
 @slow
@@ -167,6 +173,14 @@ def test_report_embeds_every_plot(demo):
     for png in PLOTS:
         assert base64.b64decode(embedded[png]) == (out / png).read_bytes(), png
     assert f"<b>{summary['count']['count']}</b> fruit" in doc
+    sc = summary["count"]["score"]
+    errors = doc[doc.index('<table id="errors">') :].split("</table>")[0]
+    for cause, n in sc["errors"]["missed_must"].items():
+        assert re.search(rf"missed must fruit: {cause.replace('_', ' ')}</th><td>{n}</td>", errors), cause
+    band = doc[doc.index('<table id="band">') :].split("</table>")[0]
+    for p in sc["per_tree"]:
+        cells = (p["tree"], p["must"], p["must"] + p["either_way"], p["count"])
+        assert "<tr>" + "".join(f"<td>{v}</td>" for v in cells) in band, p
 
 
 @slow
