@@ -1,7 +1,7 @@
 """Counting in simulation, end to end: rendered fruit truth as an ideal detector, true odometry.
 
 (a) one small orange tree with 12 fruit, two short passes: exactly 12, precision and recall 1 (CI).
-(b) a row of 5 trees (slow, seed 0; 3 seeds with CANOPY_FULL_ACCEPTANCE=1): within 5%, tree right >= 90%.
+(b) a row of 5 trees (slow, seeds 0, 1 and 2): within 5%, tree right >= 90%.
 Counting gets a FlightData only; the fruit table is used for scoring and a test deletes it.
 """
 
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 
 import numpy as np
 import pycolmap
@@ -94,6 +93,19 @@ def test_canopy_count_bad_input(tmp_path, capsys):
     (tmp_path / "f" / "flight.json").write_text('{"schema": "canopy.flight/1", "frames": []}')
     assert main(["count", str(tmp_path / "f"), "--out", str(tmp_path / "o")]) == 2
     assert "missing 'cameras'" in capsys.readouterr().err
+    # a truth recorded before the renderer kept visible shares cannot be scored fairly: refused first
+    (tmp_path / "f" / "flight.json").write_text('{"schema": "canopy.flight/1", "cameras": [], "frames": []}')
+    frame = {"stamp_ns": 5, "camera": "left", "fruit_ids": [1], "boxes_xyxy": [[0, 0, 4, 4]]}
+    old = {"fruit": [{"id": 1, "center_m": [0, 0, 1], "radius_m": 0.04, "tree": 0}], "frames": [frame]}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    argv = ["count", str(tmp_path / "f"), "--out", str(tmp_path / "o"), "--truth", str(tmp_path / "old.json")]
+    assert main(argv) == 2
+    assert "--truth" in (err := capsys.readouterr().err) and "visible shares" in err
+    assert main([*argv[:-1], str(tmp_path / "none.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main([*argv, "--depth-of-view", "0"]) == 2
+    assert "--depth-of-view" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 class _Replay(Actor):
@@ -155,11 +167,8 @@ def test_reconstruction_actor_counts_after_landing(small_flight, tmp_path):
     assert json.loads((tmp_path / "out" / "count.json").read_text())["count"] == 12
 
 
-ROW_SEEDS = [0, 1, 2] if os.environ.get("CANOPY_FULL_ACCEPTANCE") else [0]
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", ROW_SEEDS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_row_of_five_trees(seed):
     """(b): within 5% of the truth, tree right for >= 90% of matched fruit. Fruit seen in a few frames at a
     narrow angle get their depth from the box size (a prior), which puts them on the right tree and in the
