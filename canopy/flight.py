@@ -43,6 +43,8 @@ from sim.render import Renderer
 from sim.sensor_actors import CameraStream, RgbCameraActor, SensorSuite, sensor_actors
 from sim.world import World, WorldConfig
 
+RGB_STREAM = "rgb_{}"  # the RGB stream (actor and camera name) of each mission camera
+
 
 @dataclass(frozen=True)
 class FlightOptions:
@@ -153,9 +155,8 @@ def build_flight_graph(opts: FlightOptions, scene: Scene, clock) -> tuple[Graph,
             stream = CameraStream(
                 cam.width, cam.height, cam.hfov_deg, rate_hz, np.asarray(cam.body_from_camera)
             )
-            sensors[f"rgb_{cam.name}"] = RgbCameraActor(
-                f"rgb_{cam.name}", renderer, world.state_at, stream, suite.lighting
-            )
+            name = RGB_STREAM.format(cam.name)
+            sensors[name] = RgbCameraActor(name, renderer, world.state_at, stream, suite.lighting)
     for actor in sensors.values():
         graph.add(actor)
     ports = SensorPorts(

@@ -1,26 +1,16 @@
 """Simulation only: a count scored against its flight's truth by the fair scorer, for count.json.
 
 `canopy count --truth`, the demo and `canopy eval count` all score through `score_count`, so the `score`
-section of count.json means the same wherever it was written.
+section of count.json means the same wherever it was written. (Imports inside the functions: every
+`canopy` command imports this module when it builds its parser.)
 """
 
 from __future__ import annotations
 
-import numpy as np
-
-from actors.reconstruction.score import (
-    MUST,
-    FlightTruth,
-    PipelineTrace,
-    depth_of_view,
-    fruit_levels,
-    score_flight,
-)
-
 DEFAULT_DEPTH_OF_VIEW_M = 5.0  # the simulated cameras' default depth of view (sim.cameras.Camera)
 
 
-def scorable(truth: FlightTruth) -> str | None:
+def scorable(truth) -> str | None:
     """Why `truth` cannot be scored (recorded before the renderer kept every fruit's visible share), or
     None when it can."""
     for ft in truth.frames:
@@ -33,18 +23,25 @@ def scorable(truth: FlightTruth) -> str | None:
 
 
 def depth_for(mission, default_m: float | None = None) -> float | dict[str, float]:
-    """The cameras' depth of view for scoring: the mission's, else `default_m` (else the simulator's)."""
+    """The cameras' depth of view for scoring: the mission's (by camera name, and by the name of the RGB
+    stream a simulated flight records for it), else `default_m` (else the simulator's)."""
     if mission is not None:
-        return depth_of_view(mission)
+        from actors.reconstruction.score import depth_of_view
+        from canopy.flight import RGB_STREAM
+
+        depth = depth_of_view(mission)
+        return {**depth, **{RGB_STREAM.format(name): d for name, d in depth.items()}}
     return float(default_m if default_m is not None else DEFAULT_DEPTH_OF_VIEW_M)
 
 
-def score_count(result, truth: FlightTruth, max_depth_m, odometry_est, tree_ids) -> dict:
+def score_count(result, truth, max_depth_m, odometry_est, tree_ids) -> dict:
     """The fair score of a `CountResult`: levels, band, world and aligned matching, each error's cause.
 
     `odometry_est`: the poses counting used (the flight's); with the truth's own poses the map is also
     scored after the trajectory alignment. `tree_ids`: the mission's trees.
     """
+    from actors.reconstruction.score import PipelineTrace, score_flight
+
     trace = PipelineTrace.from_count(result) if result.tracks else None
     return score_flight(
         result.fruit_xyz,
@@ -59,8 +56,12 @@ def score_count(result, truth: FlightTruth, max_depth_m, odometry_est, tree_ids)
     )
 
 
-def must_fruit(truth: FlightTruth, max_depth_m) -> np.ndarray:
+def must_fruit(truth, max_depth_m):
     """Rows of the truth's fruit table that must be counted (for plots)."""
+    import numpy as np
+
+    from actors.reconstruction.score import MUST, fruit_levels
+
     return np.flatnonzero(fruit_levels(truth.frames, truth.table, max_depth_m) == MUST)
 
 
