@@ -529,7 +529,7 @@ def plot_count_vs_truth(summary: dict, path: Path, ideal: dict | None = None) ->
         )
     trees = sorted(must)
     x = np.arange(len(trees))
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(trees) + 3), 4.8))
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(trees) + 3) + 3, 4.8))
     ax.bar(x, [on_tree[t] for t in trees], 0.9, color="0.94", edgecolor="0.8",
            label="fruit on the tree (all, most hidden)")  # fmt: skip
     ax.bar(x, [either[t] for t in trees], 0.9, bottom=[must[t] for t in trees], color="tab:green", alpha=0.3,
@@ -546,9 +546,9 @@ def plot_count_vs_truth(summary: dict, path: Path, ideal: dict | None = None) ->
     title = f"count {summary['count']}, band [{sc.get('must')}, {top}]"
     title += f", {sc.get('trees_in_band')} of {sc.get('trees')} trees in band"
     if ideal:
-        title += f"; ideal detector {ideal['count']}, {ideal['score']['trees_in_band']} trees in band"
+        title += f"\nideal detector: count {ideal['count']}, {ideal['score']['trees_in_band']} trees in band"
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
