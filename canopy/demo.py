@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from actors.detector.factory import FLIGHT_UPSCALE
+from sim.orchard_gen import OrchardLayout
 
 RGB_HFOV_DEG = 90.0  # the D455 colour camera the simulated flight renders
 
@@ -47,11 +48,9 @@ class DemoConfig:
     """Sizes of one demo run; `quick()` is the CI version."""
 
     seed: int = 0
-    species: str = "apple"
-    rows: int = 2
-    trees_per_row: int = 3
-    tree_spacing_m: float = 4.0
-    row_spacing_m: float = 6.0
+    layout: OrchardLayout = OrchardLayout(
+        species="apple", rows=2, trees_per_row=3, tree_spacing_m=4.0, row_spacing_m=6.0
+    )
     study_blocks: int = 2
     study_heights_m: tuple[float, ...] = (1.5, 2.0, 2.5, 3.0)
     study_rigs: tuple[str, ...] = ("front", "side_pair")
@@ -75,7 +74,7 @@ class DemoConfig:
     @classmethod
     def quick_config(cls, **kw) -> DemoConfig:
         base = dict(
-            trees_per_row=1,
+            layout=replace(cls.layout, trees_per_row=1),
             study_blocks=1,
             study_heights_m=(1.5, 2.0),  # low: takeoff and landing are most of a short flight
             study_step_m=1.0,
@@ -125,13 +124,7 @@ def heights_config(cfg: DemoConfig):
     from sim.studies import CameraConfig, HeightsConfig, OrchardConfig
 
     return HeightsConfig(
-        orchard=OrchardConfig(
-            species=cfg.species,
-            rows=cfg.rows,
-            trees_per_row=cfg.trees_per_row,
-            row_spacing_m=cfg.row_spacing_m,
-            tree_spacing_m=cfg.tree_spacing_m,
-        ),
+        orchard=OrchardConfig(cfg.layout),
         camera=CameraConfig(
             hfov_deg=RGB_HFOV_DEG,
             vfov_deg=cfg.vfov_deg,
@@ -262,11 +255,7 @@ def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tu
         log.unlink()
     opts = FlightOptions(
         seed=cfg.seed,
-        species=cfg.species,
-        rows=cfg.rows,
-        trees_per_row=cfg.trees_per_row,
-        tree_spacing_m=cfg.tree_spacing_m,
-        row_spacing_m=cfg.row_spacing_m,
+        layout=cfg.layout,
         height_m=mission.height_m,
         rig=mission.rig,
         mission=str(mission_path),
@@ -367,7 +356,7 @@ def _model_detector(cfg: DemoConfig, config, info: dict[str, Any]) -> Callable:
 
 def load_truth(out: Path):
     """The flight's simulation truth (`out/truth.json`, written by `fly`)."""
-    from actors.reconstruction.flight_dir import load_flight_truth
+    from actors.reconstruction.flight_log import load_flight_truth
 
     truth = load_flight_truth(out / "truth.json")
     if truth is None:
@@ -385,8 +374,8 @@ def count(
 
     from actors.mission import Mission
     from actors.reconstruction.count import CountConfig, count_flight
-    from actors.reconstruction.flight import TreeRef
-    from actors.reconstruction.flight_dir import load_flight_log
+    from actors.reconstruction.flight_data import TreeRef
+    from actors.reconstruction.flight_log import load_flight_log
     from actors.reconstruction.outputs import write_outputs
     from canopy.scoring import depth_for, must_fruit, score_count
     from sim.species import get_species
@@ -410,7 +399,7 @@ def count(
     read_s = time.perf_counter() - t0
     if not flight.frames:
         raise DemoError(f"{log}: the flight recorded no RGB frames")
-    radius = get_species(cfg.species).fruit.radius_m  # the species' typical fruit, not the fruit table
+    radius = get_species(cfg.layout.species).fruit.radius_m  # the species' typical fruit, not the fruit table
     config = CountConfig(fruit_radius_m=radius)
     detector: dict[str, Any] = {"kind": cfg.detector}
     timings: dict[str, float] = {"read_log": read_s}
@@ -747,13 +736,13 @@ def run_demo(cfg: DemoConfig, out: Path, console=None) -> dict:
         with times.stage("orchard"):
             orchard = build_demo_orchard(cfg)
         summary["orchard"] = {
-            "species": cfg.species,
-            "rows": cfg.rows,
+            "species": cfg.layout.species,
+            "rows": cfg.layout.rows,
             "trees": len(orchard.trees),
             "fruit": int(len(orchard.fruit_id)),
             "faces": int(orchard.n_faces),
-            "tree_spacing_m": cfg.tree_spacing_m,
-            "row_spacing_m": cfg.row_spacing_m,
+            "tree_spacing_m": cfg.layout.tree_spacing_m,
+            "row_spacing_m": cfg.layout.row_spacing_m,
         }
         stage_done("orchard", task)
 

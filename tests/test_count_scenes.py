@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from actors.messages import Detections, FruitTruth, Odometry
-from actors.reconstruction.flight import CameraInfo, FlightData, FrameRef, TreeRef
+from actors.reconstruction.flight_data import CameraInfo, FlightData, FrameRef, TreeRef
 from actors.reconstruction.score import FruitTable
 from sim.cameras import make_rig
 from sim.orchard import PART_FRUIT, Orchard
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.paths import body_poses
 from sim.render import FruitVisibility, Renderer
 
@@ -129,7 +129,7 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
     `n_fruit` that a coarse pass sees from several poses and that do not touch each other.
     """
     orch = build_orchard(
-        1, 1, species="orange", seed=seed, jitter_m=0.0, height_m=2.5, trunk_height_m=0.6,
+        OrchardLayout(species="orange", jitter_m=0.0), seed, height_m=2.5, trunk_height_m=0.6,
         fruit_count=3 * n_fruit, leaf_density=0.15, ground_margin_m=3.0,
     )  # fmt: skip
     pts, yaw = side_passes((-1.2, 1.2), 0.0, offset_m, z_m, 0.3)
@@ -157,8 +157,9 @@ def row_of_five_flight(
     """The counting acceptance's scene (b): a row of 5 orange trees (or `trees`), the out-bound pass
     through the canopy beside them."""
     orch = build_orchard(
-        1, trees, tree_spacing_m=2.6, species="orange", seed=seed, jitter_m=0.2, height_m=2.5,
-        trunk_height_m=0.6, fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
+        OrchardLayout(species="orange", trees_per_row=trees, tree_spacing_m=2.6, jitter_m=0.2), seed,
+        height_m=2.5, trunk_height_m=0.6,
+        fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
     )  # fmt: skip
     xs = [t.trunk_xy[0] for t in orch.trees]
     pts, yaw = side_passes((min(xs) - 1.0, max(xs) + 1.0), 0.0, 1.8, 1.4, step_m)

@@ -14,11 +14,11 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from actors import frames
+from actors.autopilot import px4
 from actors.messages import FlightControllerState, ImuSample, Odometry, RateThrustSetpoint
 from runtime import Actor, Graph, Input, SimClock
 from runtime.bytelink import MemoryLink
-from sim import px4_modes
-from sim.flight_controller import FcConfig, SimFlightController
+from sim.flight_controller import FcConfig, SimFlightController, flown_mode
 from sim.quadrotor import Quadrotor, QuadrotorParams
 from sim.world import World
 
@@ -27,7 +27,7 @@ from mavlink_script import Plan, ScriptedCompanion, window  # noqa: E402
 
 S = 1_000_000_000
 D5 = np.radians(5.0)  # half of a 10 degree roll
-OFFBOARD = px4_modes.encode_custom_mode(px4_modes.MAIN_OFFBOARD)
+OFFBOARD = px4.encode_custom_mode(px4.MAIN_OFFBOARD)
 
 
 class Sink(Actor):
@@ -127,6 +127,23 @@ def test_same_trace_digest_twice(flight):
     assert other_seed.trace_digest != result.trace_digest
 
 
+def test_requested_modes_map_to_the_three_it_flies():
+    """Every (main, sub) a DO_SET_MODE can carry, against the rule written out by number: offboard is
+    offboard, position and altitude control hold (no sticks), AUTO loiter or no sub mode holds, AUTO land
+    lands, anything else (manual, acro, stabilized, AUTO mission, RTL, takeoff, unknown) is refused."""
+    for main in range(-1, 12):
+        for sub in range(-1, 10):
+            if main == px4.MAIN_OFFBOARD:
+                want = "offboard"
+            elif main in (px4.MAIN_POSCTL, px4.MAIN_ALTCTL):
+                want = "hold"
+            elif main == px4.MAIN_AUTO:
+                want = {px4.SUB_AUTO_LOITER: "hold", px4.SUB_AUTO_LAND: "land", 0: "hold"}.get(sub)
+            else:
+                want = None
+            assert flown_mode(main, sub) == want, (main, sub)
+
+
 def test_offboard_refused_without_setpoints_then_failsafe_lands():
     world, comp, _ = fly(Plan(prestream_s=0.0, hold_s=3.0, stop_streaming_after_hold=True), duration_s=40)
     assert comp.log.refused and comp.log.refused[0][1] == mavlink.MAV_RESULT_DENIED
@@ -144,7 +161,7 @@ def test_offboard_refused_without_setpoints_then_failsafe_lands():
     assert np.all(np.abs(z_hold - 2.0) < 0.3)
     assert t_disarm > t_land and window(world.track, t_disarm, t_disarm + S, col=3).max() == 0.0
     hb_modes = {c for t, _, c in comp.log.heartbeats if t_fs < t < t_land}
-    assert hb_modes == {px4_modes.custom_mode_of("hold")}
+    assert hb_modes == {px4.custom_mode("hold")}
     assert not world.collided
 
 
@@ -218,7 +235,7 @@ def test_telemetry_by_hand():
         [imu.xacc, imu.yacc, imu.zacc], [0, -9.81 * np.sin(2 * D5), -9.81 * np.cos(2 * D5)], atol=1e-5
     )
     hb = got["HEARTBEAT"]
-    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.custom_mode == px4_modes.custom_mode_of("hold")
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.custom_mode == px4.custom_mode("hold")
     assert (
         not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         and hb.system_status == mavlink.MAV_STATE_STANDBY

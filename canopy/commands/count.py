@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="count fruit after a flight (detector, ByteTrack, COLMAP, DBSCAN, trees)",
         description=__doc__.split("\n\n", 1)[1]
         + " A flight directory holds flight.json (cameras, frames, odometry, trees), frames/ and optionally "
-        "detections.json; see actors/reconstruction/flight_dir.py.",
+        "detections.json; see actors/reconstruction/flight_log.py.",
     )
     p.add_argument("flight", type=Path, metavar="FLIGHT_DIR_OR_LOG", help="flight directory or .mcap log")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
@@ -62,8 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _flight(args: argparse.Namespace):
     """The options checked, and the flight loaded with the mission's trees."""
     from actors.mission import Mission, MissionError
-    from actors.reconstruction.flight import TreeRef
-    from actors.reconstruction.flight_dir import FlightFormatError, load_flight
+    from actors.reconstruction.flight_data import TreeRef
+    from actors.reconstruction.flight_log import FlightFormatError, load_flight
 
     if not args.flight.exists():
         raise UsageError(f"flight {args.flight} does not exist")
@@ -89,7 +89,7 @@ def _flight(args: argparse.Namespace):
 
 def _truth(args: argparse.Namespace):
     """The simulation truth to score against (checked before counting), or None."""
-    from actors.reconstruction.flight_dir import FlightFormatError, load_flight_truth
+    from actors.reconstruction.flight_log import FlightFormatError, load_flight_truth
     from canopy.scoring import scorable
 
     if args.truth is None and not args.flight.is_dir():

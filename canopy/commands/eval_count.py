@@ -59,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _config(args: argparse.Namespace):
     """The run's DemoConfig, every option checked before any work."""
     from canopy.demo import DemoConfig
+    from sim.orchard_gen import OrchardLayout
     from sim.species import SPECIES
 
     if args.model is not None and not args.model.is_file():
@@ -74,10 +75,9 @@ def _config(args: argparse.Namespace):
         try:
             kept = json.loads((args.out / OPTIONS).read_text())
             known = {f.name for f in fields(DemoConfig)}
-            cfg = DemoConfig(
-                **{k: (tuple(v) if isinstance(v, list) else v) for k, v in kept.items() if k in known}
-            )
-        except (json.JSONDecodeError, TypeError) as exc:
+            kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in kept.items() if k in known}
+            cfg = DemoConfig(**{**kw, "layout": OrchardLayout(**kept["layout"])})
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             raise UsageError(f"--recount: {args.out / OPTIONS} is not an options file ({exc})") from None
         return replace(cfg, detector=args.detector, model=model)
     if args.species not in SPECIES:
@@ -88,11 +88,12 @@ def _config(args: argparse.Namespace):
         )
     if args.trees_per_row < 1:
         raise UsageError(f"--trees-per-row must be at least 1, got {args.trees_per_row}")
+    layout = replace(
+        DemoConfig.layout, species=args.species, rows=args.rows, trees_per_row=args.trees_per_row
+    )
     return DemoConfig(
         seed=args.seed,
-        species=args.species,
-        rows=args.rows,
-        trees_per_row=args.trees_per_row,
+        layout=layout,
         estimator=args.estimator,
         detector=args.detector,
         model=model,
@@ -163,8 +164,9 @@ def main(args: argparse.Namespace) -> int:
             raise JobFailed(f"counting failed: {exc}") from None
     result = {
         **evaluation(counted["score"]),
-        "config": {k: v for k, v in asdict(cfg).items() if k in ("seed", "species", "rows", "trees_per_row",
-                                                                 "estimator", "detector", "model")},
+        "config": {"seed": cfg.seed, "species": cfg.layout.species, "rows": cfg.layout.rows,
+                   "trees_per_row": cfg.layout.trees_per_row, "estimator": cfg.estimator,
+                   "detector": cfg.detector, "model": cfg.model},
         "flight": _flight_figures(out),
         "aligned_ate_rmse_m": counted["score"]["aligned"].get("ate_rmse_m"),
         "count_json": str(out / "count" / "count.json"),
