@@ -142,9 +142,9 @@ def test_count_is_sane_and_only_from_the_log(demo, tmp_path):
     # The pipeline on perfect boxes: close to the band. The detector's own count is reported as it is.
     assert 0.6 * si["must"] <= ideal["count"] <= 1.4 * (si["must"] + si["either_way"]), si
     # (The quick demo's small frames show few fruit 8 px across, so few must be counted: the check is on
-    # the estimates that lie on a fruit seen at all, one to one within 2 fruit radii after the alignment.)
-    matched = si["aligned"]["matched_must"] + si["aligned"]["matched_either_way"]
-    print(f"ideal boxes: {ideal['count']} counted, {si['aligned']}, errors {si['errors']['missed_must']}")
+    # the estimates that lie on a fruit seen at all, one to one within 2 fruit radii, in the world frame.)
+    matched = si["world"]["matched_must"] + si["world"]["matched_either_way"]
+    print(f"ideal boxes: {ideal['count']} counted, world {si['world']}, aligned {si['aligned']}")
     assert matched > 0.2 * ideal["count"] and si["errors"]["wrong_tree"] <= 0.2 * matched
     assert 0 <= ct["count"] <= 1.5 * (sc["must"] + sc["either_way"])
     assert sum(ct["per_tree"].values()) == ct["count"]
