@@ -4,7 +4,8 @@
 RGB camera through OpenCV, or the flight controller's IMU mapped to our clock by TIMESYNC), the
 autopilot link over the configured serial URL, then the vehicle part (estimator, planner, controller,
 flight manager) from `canopy.vehicle_graph.add_vehicle`, the same builder the simulated flight uses;
-then detector, recorder and telemetry. Operator commands from telemetry go to the flight manager.
+then detector, telemetry and the recorder (`canopy.vehicle_graph.add_recorder`, as in the simulated
+flight). Operator commands from telemetry go to the flight manager.
 
 On SIGINT / SIGTERM, `land_and_stop` asks the flight manager to land (`request_land`: airborne it
 lands, on the ground it disarms) and waits for it to report "landed" (the flight controller disarmed)
@@ -21,14 +22,35 @@ import math
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from actors.messages import AutopilotRequest, CameraIntrinsics, Command, Event, FlightControllerState
+from actors.autopilot.protocol import AutopilotConfig
+from actors.autopilot.timesync import TimesyncAutopilotLink
+from actors.camera.actor import CameraActor
+from actors.camera.opencv_camera import CaptureSource
+from actors.detector.actor import DetectorActor
+from actors.messages import CameraIntrinsics
+from actors.mission import Mission, MissionError
+from actors.realsense.actor import D455Actor
+from actors.reconstruction.flight_data import TreeRef
+from actors.recorder.schemas import ImageOptions
+from actors.telemetry.actor import Telemetry, connect_telemetry
+from actors.telemetry.health import graph_health
+from actors.telemetry.mqtt import LinkConfig, parse_broker
 from canopy.vehicle_config import VehicleConfig, VehicleConfigError, read_secret
+from canopy.vehicle_graph import (
+    SensorPorts,
+    VehicleSettings,
+    add_count_preview,
+    add_post_flight_count,
+    add_recorder,
+    add_vehicle,
+    run_post_flight,
+)
 from runtime import Graph, Policy, RestartPolicy, WallClock, s_to_ns
 
 CLEAN_STOPS = ("landed", "disarmed", "no_link", "not_flying")  # outcomes of a stop that exit 0
@@ -45,9 +67,11 @@ class DaemonGraph:
     log_path: Path | None = None
     autopilot: Any = None  # the TimesyncAutopilotLink
     manager: Any = None  # the FlightManagerActor (None in a calibration run)
+    trees: list | None = None  # the mission's trees (TreeRef), for the post-flight count per tree
 
 
-def _matrix(m) -> np.ndarray:
+def _pose_or_identity(m) -> np.ndarray:
+    """A mount from the file, or the identity until it is calibrated."""
     return np.asarray(m, float) if m is not None else np.eye(4)
 
 
@@ -90,10 +114,8 @@ def readiness(cfg: VehicleConfig, calibration_run: bool = False) -> list[str]:
     return problems
 
 
-def load_mission(cfg: VehicleConfig):
+def load_mission(cfg: VehicleConfig) -> Mission:
     """The mission of `mission.file`, its start yaw checked against `estimator.initial_yaw_rad`."""
-    from actors.mission import Mission, MissionError
-
     path = cfg.resolve(cfg.mission.file)
     try:
         mission = Mission.load(path)
@@ -110,38 +132,44 @@ def load_mission(cfg: VehicleConfig):
     return mission
 
 
-def vehicle_settings(cfg: VehicleConfig):
-    """`VehicleSettings` for `add_vehicle` from the vehicle file."""
-    from actors.autopilot.protocol import AutopilotConfig
-    from actors.controller.geometric import ControllerConfig
-    from actors.estimator.actor import vio_config_from_dict
-    from actors.estimator.vio import VioConfig
-    from actors.planner.rappids import PlannerConfig
-    from canopy.vehicle_graph import VehicleSettings
-
-    est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
-    where = f"{cfg.source}: estimator.vio"
-    try:
-        vio = vio_config_from_dict(dict(est.vio), where) if est.vio else VioConfig()
-    except (TypeError, ValueError) as exc:
-        raise VehicleConfigError(str(exc) if str(exc).startswith(where) else f"{where}: {exc}") from None
+def vehicle_settings(cfg: VehicleConfig) -> VehicleSettings:
+    """`VehicleSettings` for `add_vehicle`: the file's sections are the actors' configs."""
+    est = cfg.estimator
     return VehicleSettings(
         estimator_mode=est.mode,
-        vio=vio,
+        vio=est.vio,
         odometry_rate_hz=est.odometry_rate_hz,
-        planner=PlannerConfig(
-            vehicle_radius_m=pc.vehicle_radius_m,
-            safety_margin_m=pc.safety_margin_m,
-            max_speed_mps=pc.max_speed_mps,
-            candidates_per_frame=pc.candidates_per_frame,
-        ),
-        controller=ControllerConfig(
-            mass_kg=cc.mass_kg,
-            rate_hz=cc.rate_hz,
-            max_tilt_rad=math.radians(cc.max_tilt_deg),
-            max_thrust_n=cc.max_thrust_n,
-        ),
+        planner=cfg.planner,
+        controller=cfg.controller,
         autopilot=AutopilotConfig(),  # unused: the daemon passes its own TIMESYNC link
+    )
+
+
+def telemetry_actor(cfg: VehicleConfig, g: Graph) -> Telemetry:
+    """The telemetry actor of the vehicle file, reporting `g`'s health."""
+    t = cfg.telemetry
+    host, port = parse_broker(t.broker)
+    secrets = {}
+    for kind in ("password", "command_token"):
+        try:
+            secrets[kind] = read_secret(cfg, kind)
+        except VehicleConfigError:
+            secrets[kind] = None  # a dry run reports it through readiness()
+    return Telemetry(
+        "telemetry",
+        cfg.vehicle_id,
+        LinkConfig(
+            host=host,
+            port=port,
+            username=t.username,
+            password=secrets["password"] if t.username is not None else None,
+            tls=t.tls,
+            tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
+            tls_insecure=t.tls_insecure,
+        ),
+        command_token=secrets["command_token"] or "",
+        state_hz=t.state_hz,
+        health=lambda: graph_health(g),
     )
 
 
@@ -156,17 +184,46 @@ def build_daemon_graph(
     without (a calibration run, or a file not ready to fly) only the sensors, the autopilot link,
     detector, recorder and telemetry are built, and nothing commands the vehicle.
     """
-    from actors.autopilot.protocol import AutopilotConfig
-    from actors.autopilot.timesync import TimesyncAutopilotLink
-    from actors.telemetry.actor import connect_telemetry
-
     g = Graph(f"daemon-{cfg.vehicle_id}")
     out = DaemonGraph(g, cfg, log_path=log_path)
-    rates = out.rates
     restart = RestartPolicy(kind="on_failure", max_restarts=5)
+    out.autopilot = autopilot_link(cfg, out.rates)
+    events = ["autopilot.events", *add_sensors(g, cfg, out.rates, restart)]
+    d455 = cfg.cameras.d455
+    imu = "autopilot.imu" if cfg.imu.source == "flight_controller" else ("d455.imu" if d455.enabled else None)
+    mission = load_mission(cfg) if fly and cfg.mission.file is not None else None
+    if mission is not None:
+        vio = cfg.estimator.mode == "vio"
+        ports = SensorPorts(
+            imu=imu if vio else None,
+            stereo="d455.stereo" if vio and d455.enabled else None,
+            depth="d455.depth" if d455.enabled else None,
+            rgb="rgb.frames" if cfg.cameras.rgb.enabled else None,
+        )
+        add_vehicle_part(out, mission, ports, restart)
+        events.append("manager.events")
+    else:
+        g.add(out.autopilot, restart)
+        what = "calibration run" if not fly else "no mission.file"
+        out.notes.append(f"{what}: no estimator, planner, controller or flight manager; nothing is commanded")
+    if cfg.detector.enabled:
+        det = cfg.detector
+        g.add(DetectorActor("detector", replace(det, model_path=cfg.resolve(det.model_path))), restart)
+        out.rates["detector"] = f"per RGB frame, {cfg.resolve(det.model_path).name}"
+        g.connect("rgb.frames", "detector.frames", Policy.DROP_OLDEST, 1)
+    if cfg.telemetry.enabled:
+        add_telemetry(out, events, restart)
+    if cfg.recorder.enabled:
+        add_flight_log(out, imu, events)
+    g.order()  # refuse a loop without a feedback edge now
+    return out
+
+
+def autopilot_link(cfg: VehicleConfig, rates: dict[str, str]) -> TimesyncAutopilotLink:
+    """The MAVLink link to PX4 over the file's URL, with TIMESYNC (and the FC's IMU if it is the source)."""
     ap = cfg.autopilot
     fc_imu = cfg.imu.source == "flight_controller"
-    autopilot = TimesyncAutopilotLink(
+    link = TimesyncAutopilotLink(
         "autopilot",
         AutopilotConfig(
             url=ap.link_url,
@@ -181,16 +238,17 @@ def build_daemon_graph(
         timesync_period_s=cfg.imu.timesync_period_s,
         imu_rate_hz=cfg.imu.fc_rate_hz if fc_imu else None,
     )
-    out.autopilot = autopilot
     rates["autopilot"] = f"{ap.link_url}; heartbeat 1 Hz, TIMESYNC every {cfg.imu.timesync_period_s:g} s" + (
         f", HIGHRES_IMU asked at {cfg.imu.fc_rate_hz:g} Hz" if fc_imu else ""
     )
-    events = ["autopilot.events"]
+    return link
 
+
+def add_sensors(g: Graph, cfg: VehicleConfig, rates: dict[str, str], restart: RestartPolicy) -> list[str]:
+    """The D455 and the RGB camera the file enables; returns their event outputs."""
+    events = []
     d455 = cfg.cameras.d455
     if d455.enabled:
-        from actors.realsense.actor import D455Actor
-
         g.add(
             D455Actor(
                 "d455",
@@ -202,8 +260,10 @@ def build_daemon_graph(
                 accel_rate_hz=d455.accel_rate_hz,
                 emitter=d455.emitter,
                 max_depth_m=d455.max_depth_m,
-                body_from_camera=_matrix(d455.body_from_camera),
-                camera_from_imu=None if d455.camera_from_imu is None else _matrix(d455.camera_from_imu),
+                body_from_camera=_pose_or_identity(d455.body_from_camera),
+                camera_from_imu=None
+                if d455.camera_from_imu is None
+                else np.asarray(d455.camera_from_imu, float),
             ),
             restart,
         )
@@ -212,12 +272,8 @@ def build_daemon_graph(
             f"IMU {d455.gyro_rate_hz} Hz (accel {d455.accel_rate_hz} Hz), emitter {d455.emitter}"
         )
         events.append("d455.events")
-
     rgb = cfg.cameras.rgb
     if rgb.enabled:
-        from actors.camera.actor import CameraActor
-        from actors.camera.opencv_camera import CaptureSource
-
         intr = rgb_intrinsics(cfg)
         if intr is None:  # a dry run of an uncalibrated file: nominal 90 degrees until calibrated
             intr = CameraIntrinsics.from_fov(rgb.width_px, rgb.height_px, 90.0)
@@ -228,155 +284,92 @@ def build_daemon_graph(
             source = CaptureSource(video_file=str(cfg.resolve(rgb.video_file)), **kw)
         else:
             source = CaptureSource(device=rgb.device if rgb.device is not None else 0, **kw)
-        g.add(
-            CameraActor("rgb", source, intr, _matrix(rgb.body_from_camera), time_offset_s=rgb.time_offset_s),
-            restart,
+        camera = CameraActor(
+            "rgb", source, intr, _pose_or_identity(rgb.body_from_camera), time_offset_s=rgb.time_offset_s
         )
+        g.add(camera, restart)
         rates["rgb"] = f"{rgb.rate_hz:g} Hz, {rgb.width_px}x{rgb.height_px}, {source.describe()}"
         events.append("rgb.events")
+    return events
 
-    imu_src = "autopilot.imu" if fc_imu else ("d455.imu" if d455.enabled else None)
-    mission = load_mission(cfg) if fly and cfg.mission.file is not None else None
-    if mission is not None:
-        from canopy.vehicle_graph import SensorPorts, add_vehicle
 
-        vio = cfg.estimator.mode == "vio"
-        ports = SensorPorts(
-            imu=imu_src if vio else None,
-            stereo="d455.stereo" if vio and d455.enabled else None,
-            depth="d455.depth" if d455.enabled else None,
-            rgb="rgb.frames" if rgb.enabled else None,
+def add_vehicle_part(out: DaemonGraph, mission: Mission, ports: SensorPorts, restart: RestartPolicy) -> None:
+    """Estimator, planner, controller and flight manager on the daemon's autopilot link."""
+    cfg = out.config
+    parts = add_vehicle(
+        out.graph, mission, ports, vehicle_settings(cfg), autopilot=out.autopilot, restart=restart
+    )
+    out.manager = parts["manager"]
+    out.trees = TreeRef.from_mission(mission)
+    est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
+    out.rates["estimator"] = f"{est.mode}: odometry at {est.odometry_rate_hz:g} Hz"
+    out.rates["planner"] = (
+        f"per depth frame, {pc.candidates_per_frame} candidates, <= {pc.max_speed_mps:g} m/s"
+    )
+    out.rates["controller"] = f"{cc.rate_hz:g} Hz"
+    out.rates["manager"] = (
+        f"20 Hz, {len(mission.waypoints_m)} waypoints at {mission.height_m:g} m; "
+        "SIGINT/SIGTERM: land, or disarm on the ground"
+    )
+    if ports.depth is None:
+        out.notes.append("no D455: no depth for the planner (in the mission its timeout lands the vehicle)")
+
+
+def add_telemetry(out: DaemonGraph, events: list[str], restart: RestartPolicy) -> None:
+    """MQTT to the ground station: state, events and health out; validated commands to the manager."""
+    g, cfg, t = out.graph, out.config, out.config.telemetry
+    host, port = parse_broker(t.broker)
+    g.add(telemetry_actor(cfg, g), restart)
+    out.rates["telemetry"] = f"MQTT {host}:{port}, state {t.state_hz:g} Hz, health 1 Hz"
+    flying = out.manager is not None
+    connect_telemetry(
+        g,
+        "telemetry",
+        odometry="estimator.odometry" if flying else None,
+        fc_state="autopilot.state",
+        events=list(events),
+    )
+    if flying:  # validated commands close a loop (the manager's events): feedback
+        g.connect("telemetry.command", "manager.command", Policy.BLOCK, 8, feedback=True)
+    if out.trees is not None and cfg.detector.enabled and cfg.cameras.rgb.enabled:
+        add_count_preview(
+            g, out.trees, "detector.detections", "rgb.frames", "estimator.odometry", "telemetry.count"
         )
-        parts = add_vehicle(g, mission, ports, vehicle_settings(cfg), autopilot=autopilot, restart=restart)
-        out.manager = parts["manager"]
-        est, pc, cc = cfg.estimator, cfg.planner, cfg.controller
-        rates["estimator"] = f"{est.mode}: odometry at {est.odometry_rate_hz:g} Hz"
-        rates["planner"] = (
-            f"per depth frame, {pc.candidates_per_frame} candidates, <= {pc.max_speed_mps:g} m/s"
-        )
-        rates["controller"] = f"{cc.rate_hz:g} Hz"
-        rates["manager"] = (
-            f"20 Hz, {len(mission.waypoints_m)} waypoints at {mission.height_m:g} m; "
-            "SIGINT/SIGTERM: land, or disarm on the ground"
-        )
-        events.append("manager.events")
-        if not d455.enabled:
-            out.notes.append(
-                "no D455: no depth for the planner (in the mission its timeout lands the vehicle)"
-            )
-    else:
-        g.add(autopilot, restart)
-        what = "calibration run" if not fly else "no mission.file"
-        out.notes.append(f"{what}: no estimator, planner, controller or flight manager; nothing is commanded")
+        out.rates["preview"] = "per detection; fruit tracks so far per tree to telemetry, at most 1 Hz"
 
-    if cfg.detector.enabled:
-        from actors.detector.actor import DetectorActor
-        from actors.detector.yolo import DetectorConfig
 
-        det = cfg.detector
-        g.add(
-            DetectorActor(
-                "detector",
-                DetectorConfig(
-                    model_path=cfg.resolve(det.model_path),
-                    conf_threshold=det.conf_threshold,
-                    iou_threshold=det.iou_threshold,
-                    intra_op_threads=det.threads,
-                ),
-            ),
-            restart,
-        )
-        rates["detector"] = f"per RGB frame, {cfg.resolve(det.model_path).name}"
-        g.connect("rgb.frames", "detector.frames", Policy.DROP_OLDEST, 1)
-
-    if cfg.telemetry.enabled:
-        from actors.telemetry.actor import Telemetry
-        from actors.telemetry.health import graph_health
-        from actors.telemetry.mqtt import LinkConfig, parse_broker
-
-        t = cfg.telemetry
-        host, port = parse_broker(t.broker)
-        secrets = {}
-        for kind in ("password", "command_token"):
-            try:
-                secrets[kind] = read_secret(cfg, kind)
-            except VehicleConfigError:
-                secrets[kind] = None  # a dry run reports it through readiness()
-        g.add(
-            Telemetry(
-                "telemetry",
-                cfg.vehicle_id,
-                LinkConfig(
-                    host=host,
-                    port=port,
-                    username=t.username,
-                    password=secrets["password"] if t.username is not None else None,
-                    tls=t.tls,
-                    tls_ca_file=str(cfg.resolve(t.tls_ca_file)) if t.tls_ca_file else None,
-                    tls_insecure=t.tls_insecure,
-                ),
-                command_token=secrets["command_token"] or "",
-                state_hz=t.state_hz,
-                health=lambda: graph_health(g),
-            ),
-            restart,
-        )
-        rates["telemetry"] = f"MQTT {host}:{port}, state {t.state_hz:g} Hz, health 1 Hz"
-        connect_telemetry(
-            g,
-            "telemetry",
-            odometry="estimator.odometry" if out.manager is not None else None,
-            fc_state="autopilot.state",
-            events=list(events),
-        )
-        if out.manager is not None:  # validated commands close a loop (the manager's events): feedback
-            g.connect("telemetry.command", "manager.command", Policy.BLOCK, 8, feedback=True)
-
-    if cfg.recorder.enabled:
-        from actors.messages import Attitude, Detections, ImuSample, Odometry, RgbFrame, Trajectory
-        from actors.recorder.actor import Recorder, connect_recorder
-        from actors.recorder.schemas import ImageOptions
-
-        r = cfg.recorder
-        streams: dict[str, type] = {"fc_state": FlightControllerState, "attitude": Attitude, "events": Event}
-        sources = {"fc_state": "autopilot.state", "attitude": "autopilot.attitude"}
-        if imu_src is not None:
-            streams["imu"], sources["imu"] = ImuSample, imu_src
-        if out.manager is not None:
-            streams["odometry"], sources["odometry"] = Odometry, "estimator.odometry"
-            streams["autopilot_request"], sources["autopilot_request"] = AutopilotRequest, "manager.request"
-            streams["trajectory"], sources["trajectory"] = Trajectory, "manager.trajectory"
-        if rgb.enabled:
-            streams["rgb"] = RgbFrame
-        if cfg.detector.enabled:
-            streams["detections"], sources["detections"] = Detections, "detector.detections"
-        if cfg.telemetry.enabled:
-            streams["commands"], sources["commands"] = Command, "telemetry.command"
-        path = log_path or Path(cfg.resolve(r.log_dir)) / f"{cfg.vehicle_id}.mcap"
-        out.log_path = path
-        g.add(
-            Recorder(
-                "recorder",
-                path,
-                streams,
-                chunk_s=r.chunk_s,
-                images=ImageOptions(r.image_encoding, r.jpeg_quality),
-                min_free_bytes=int(r.min_free_mb * 1e6),
-                floor_free_bytes=int(r.floor_free_mb * 1e6),
-                metadata={"vehicle_id": cfg.vehicle_id, "vehicle_file": cfg.source},
-            )
-        )
-        rates["recorder"] = f"MCAP {path}, images {r.image_encoding}, chunks of <= {r.chunk_s:g} s"
-        connect_recorder(g, "recorder", sources)
-        if rgb.enabled:  # images are large: a short queue (back-pressure, never loss)
-            g.connect("rgb.frames", "recorder.rgb", Policy.BLOCK, 8)
-        for src in events:
-            g.connect(src, "recorder.events", Policy.BLOCK, 64)
-        if cfg.telemetry.enabled:
-            g.connect("telemetry.events_out", "recorder.events", Policy.BLOCK, 64)
-            g.connect("recorder.events_out", "telemetry.events", Policy.DROP_OLDEST, 256, feedback=True)
-    g.order()  # refuse a loop without a feedback edge now
-    return out
+def add_flight_log(out: DaemonGraph, imu: str | None, events: list[str]) -> None:
+    """The recorder of every stream the graph has, and telemetry's events both ways."""
+    g, cfg, r = out.graph, out.config, out.config.recorder
+    flying, telemetry = out.manager is not None, cfg.telemetry.enabled
+    sources = {
+        "fc_state": "autopilot.state",
+        "attitude": "autopilot.attitude",
+        "imu": imu,
+        "odometry": "estimator.odometry" if flying else None,
+        "autopilot_request": "manager.request" if flying else None,
+        "trajectory": "manager.trajectory" if flying else None,
+        "detections": "detector.detections" if cfg.detector.enabled else None,
+        "commands": "telemetry.command" if telemetry else None,
+        "rgb": "rgb.frames" if cfg.cameras.rgb.enabled else None,
+        "events": [*events, "telemetry.events_out"] if telemetry else events,
+    }
+    path = out.log_path or Path(cfg.resolve(r.log_dir)) / f"{cfg.vehicle_id}.mcap"
+    out.log_path = path
+    add_recorder(
+        g,
+        path,
+        sources,
+        capacity={"rgb": 8},  # images are large: a short queue (back-pressure, never loss)
+        chunk_s=r.chunk_s,
+        images=ImageOptions(r.image_encoding, r.jpeg_quality),
+        min_free_bytes=int(r.min_free_mb * 1e6),
+        floor_free_bytes=int(r.floor_free_mb * 1e6),
+        metadata={"vehicle_id": cfg.vehicle_id, "vehicle_file": cfg.source},
+    )
+    out.rates["recorder"] = f"MCAP {path}, images {r.image_encoding}, chunks of <= {r.chunk_s:g} s"
+    if telemetry:
+        g.connect("recorder.events_out", "telemetry.events", Policy.DROP_OLDEST, 256, feedback=True)
 
 
 def describe(dg: DaemonGraph) -> str:
@@ -473,7 +466,11 @@ async def run_daemon(dg: DaemonGraph, echo: Callable[[str], None] = print) -> di
             loop.remove_signal_handler(sig)
         clock.close()
     manager = dg.manager
+    count = None
+    if outcome.get("stop") == "landed":
+        count = await count_after_landing(dg, echo)
     return {
+        "count": count,
         "stop": outcome.get("stop", "interrupted"),
         "phases": [p for _, p in manager.phases] if manager is not None else [],
         "requests": list(dg.autopilot.command_results) if dg.autopilot is not None else [],
@@ -481,4 +478,55 @@ async def run_daemon(dg: DaemonGraph, echo: Callable[[str], None] = print) -> di
         "log": str(dg.log_path) if dg.log_path else None,
         "actors": {n: h.status for n, h in result.health.items()},
         "failsafe": result.failsafe_reasons,
+    }
+
+
+# --------------------------------------------------------------------------------------- after landing
+
+
+def build_post_flight_graph(dg: DaemonGraph):
+    """The post-flight graph: the reconstruction actor counting from the closed log, telemetry publishing
+    its final count (and its events). Returns the graph and the actor; None when there is nothing to
+    count (no log, no mission trees, or no detector, whose boxes the count uses)."""
+    cfg = dg.config
+    if dg.log_path is None or dg.trees is None or not cfg.detector.enabled:
+        return None
+    g = Graph(f"post-flight-{cfg.vehicle_id}")
+    telemetry = cfg.telemetry.enabled
+    if telemetry:
+        g.add(telemetry_actor(cfg, g))
+    recon = add_post_flight_count(
+        g,
+        dg.log_path,
+        dg.trees,
+        count_to="telemetry.count" if telemetry else None,
+        events_to="telemetry.events" if telemetry else None,
+    )
+    return g, recon
+
+
+async def count_after_landing(dg: DaemonGraph, echo: Callable[[str], None] = print) -> dict | None:
+    """Count the flight from its closed log (a child process at nice 19) and publish the final count;
+    returns what the summary reports of it, or None when there is nothing to count."""
+    try:
+        built = build_post_flight_graph(dg)
+    except ImportError as exc:  # the count needs the recon extra, which this machine lacks
+        echo(f"canopy daemon: cannot count on this machine: {exc}")
+        return {"error": f"cannot count on this machine: {exc}", "log": str(dg.log_path)}
+    if built is None:
+        return None
+    g, recon = built
+    echo(f"canopy daemon: landed; counting from {dg.log_path} at low priority")
+    await run_post_flight(g, recon)
+    r = recon.result
+    if r is None:
+        echo(f"canopy daemon: {recon.error}")
+        return {"error": recon.error, "log": str(dg.log_path)}
+    echo(f"canopy daemon: counted {r.count} fruit; {r.count_json}")
+    return {
+        "count": r.count,
+        "per_tree": r.per_tree,
+        "frames": r.frames,
+        "log": r.log,
+        "count_json": r.count_json,
     }

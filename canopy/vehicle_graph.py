@@ -2,12 +2,17 @@
 
 What differs between the two is only where the sensor streams come from (rendered, or a D455 and
 a camera) and what the autopilot link talks to (the simulated flight controller over an in-memory
-link, or PX4 over a serial port); both are arguments here.
+link, or PX4 over a serial port); both are arguments here. The flight log is wired the same way in
+both (`add_recorder`); each names the streams it records.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,8 +27,14 @@ from actors.flight_manager.manager import ManagerConfig
 from actors.mission import Mission
 from actors.planner.actor import PlannerActor
 from actors.planner.rappids import PlannerConfig
-from runtime import Graph, RestartPolicy
+from actors.recorder.actor import Recorder, connect_recorder
+from runtime import Graph, GraphError, RestartPolicy, WallClock, s_to_ns
 from runtime.bytelink import ByteLink
+
+if TYPE_CHECKING:  # the count needs the recon extra (pycolmap); the vehicle graph imports it only to count
+    from actors.reconstruction.actor import ReconstructionActor
+    from actors.reconstruction.count import CountConfig
+    from actors.reconstruction.flight_data import TreeRef
 
 
 @dataclass(frozen=True)
@@ -118,3 +129,103 @@ def add_vehicle(
         "autopilot": autopilot,
         "manager": manager,
     }
+
+
+def add_recorder(
+    graph: Graph,
+    path: str | os.PathLike,
+    sources: Mapping[str, str | Sequence[str] | None],
+    capacity: Mapping[str, int] | None = None,
+    **options: Any,
+) -> Recorder:
+    """Add the recorder ("recorder") of `sources`: each stream (a recorder port) -> the output or outputs
+    ("actor.port", already in the graph) that feed it, or None (not recorded).
+
+    Each is connected with `block` (the log must not lose data), in the order given, with a queue of
+    64 unless `capacity` names the stream; a stream's message type is that of its first output.
+    `options` go to `Recorder` (chunking, images, disk guard, metadata).
+    """
+    feeds = {k: [v] if isinstance(v, str) else list(v) for k, v in sources.items() if v}
+    streams = {k: _output_type(graph, srcs[0]) for k, srcs in feeds.items()}
+    recorder = graph.add(Recorder("recorder", path, streams, **options))
+    for stream, srcs in feeds.items():
+        for src in srcs:
+            connect_recorder(graph, "recorder", {stream: src}, (capacity or {}).get(stream, 64))
+    return recorder
+
+
+def _output_type(graph: Graph, ref: str) -> type:
+    actor, _, port = ref.partition(".")
+    out = graph.actors[actor].outputs.get(port) if actor in graph.actors else None
+    if out is None:
+        raise GraphError(f"graph {graph.name}: no output {ref!r} to record")
+    return out.msg_type
+
+
+def add_post_flight_count(
+    graph: Graph,
+    log_path: str | Path,
+    trees: list[TreeRef],
+    config: CountConfig | None = None,
+    out_dir: str | Path | None = None,
+    count_to: str | None = None,
+    events_to: str | None = None,
+) -> ReconstructionActor:
+    """The post-flight graph's reconstruction actor, counting from the closed log `log_path` (outputs
+    beside it unless `out_dir`); its final count goes to `count_to` and its events to `events_to`
+    ("actor.port", e.g. the telemetry's)."""
+    from actors.reconstruction.actor import ReconstructionActor
+
+    recon = graph.add(ReconstructionActor("reconstruction", log_path, trees, config, out_dir))
+    if count_to:
+        graph.connect("reconstruction.count", count_to, policy="block", capacity=4)
+    if events_to:
+        graph.connect("reconstruction.events", events_to, policy="drop_oldest", capacity=256)
+    return recon
+
+
+def add_count_preview(
+    graph: Graph,
+    trees: list[TreeRef],
+    detections: str,
+    frames: str,
+    odometry: str,
+    count_to: str | None = None,
+    period_s: float = 1.0,
+):
+    """The in-flight count preview on the detector's stream ("actor.port" of detections, camera frames
+    for their calibration, and the pose estimate), tracking as the post-flight count does; its
+    `final: false` counts go to `count_to` (the telemetry's count input)."""
+    from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING
+    from actors.tracker.preview_actor import CountPreviewActor
+
+    trunks = [(t.tree_id, t.trunk_xy_m) for t in trees]
+    preview = graph.add(
+        CountPreviewActor("preview", trunks, FRUIT_TRACKING, None, FRUIT_NESTED_SHARE, period_s)
+    )
+    graph.connect(detections, "preview.detections", policy="drop_oldest", capacity=32)
+    graph.connect(frames, "preview.frames", policy="latest")
+    graph.connect(odometry, "preview.odometry", policy="latest")
+    if count_to:
+        graph.connect("preview.count", count_to, policy="drop_oldest", capacity=16)
+    return preview
+
+
+async def run_post_flight(graph: Graph, recon: ReconstructionActor, linger_s: float = 0.3) -> None:
+    """Run the post-flight graph on the wall clock until the count is made, then `linger_s` more (a few
+    telemetry ticks, so that the final count is queued to send before telemetry stops)."""
+    clock = WallClock(workers=1)
+
+    def started(_g: Graph) -> None:
+        async def stop_when_counted() -> None:
+            while not recon.done:
+                await clock.sleep(s_to_ns(0.1))
+            await clock.sleep(s_to_ns(linger_s))
+            graph.request_stop()
+
+        clock.spawn(stop_when_counted(), "post-flight")
+
+    try:
+        await graph.run(clock, seed=0, on_started=started)
+    finally:
+        clock.close()

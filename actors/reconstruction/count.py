@@ -27,7 +27,7 @@ from actors.reconstruction.triangulate import (
     triangulate_known_poses,
 )
 from actors.tracker.bytetrack import ByteTrackConfig
-from actors.tracker.multi_camera import MultiCameraTracker, frame_rate_hz
+from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING, MultiCameraTracker, frame_rate_hz
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -43,16 +43,8 @@ class CountConfig:
     # centres on its visible part stray from its centre), two fruit at least two radii (touching)
     eps_radii: float = 1.5
     class_ids: tuple[int, ...] | None = None  # detector classes that are fruit (None: all)
-    # Fruit boxes are a few pixels and move about their own size between frames, so boxes are matched
-    # with buffered IoU. The detector scores correct boxes on such small fruit well below the 0.5 that
-    # ByteTrack's split was tuned to on pedestrians, so the split sits lower, and the matching cost is
-    # IoU alone: weighting it by scores that low would leave most true matches above the gate.
-    tracker: ByteTrackConfig = field(
-        default_factory=lambda: ByteTrackConfig(
-            match_buffer=0.3, track_thresh=0.3, new_track_margin=0.05, fuse_score=False
-        )
-    )
-    nested_share: float | None = 0.6  # boxes this much inside a better one are the same fruit (None: off)
+    tracker: ByteTrackConfig = FRUIT_TRACKING  # see multi_camera.py
+    nested_share: float | None = FRUIT_NESTED_SHARE  # None: nested boxes are not merged
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     # A fruit counts once views show enough of it: `min_seen_views` views whose box is at least
     # `min_seen_share` of the whole fruit's box there (larger off the optical axis, as the fruit's image
@@ -131,22 +123,22 @@ def run_tracker(
     config: CountConfig,
     progress: Progress = _noop,
 ) -> dict[tuple[str, int], Tracks]:
-    """Every frame through the tracker in time order (frames without detections as empty ones), each
-    camera at its own frame rate; per frame, every confirmed track's box in it (`history`)."""
+    """Every frame the detector saw through the tracker in time order, each camera at the rate its frames
+    were detected; per frame, every confirmed track's box in it (`history`). A frame without detections
+    was never looked at (the vehicle's detector drops frames it cannot keep up with): it is no evidence
+    that its fruit were gone, so it is left out rather than tracked as empty."""
+    frames = [f for f in flight.frames if (f.camera, f.stamp_ns) in detections]
     by_cam: dict[str, list[int]] = {}
-    for f in flight.frames:
+    for f in frames:
         by_cam.setdefault(f.camera, []).append(f.stamp_ns)
     rates = {cam: frame_rate_hz(stamps) for cam, stamps in by_cam.items()}
     tracker = MultiCameraTracker(config.tracker, config.class_ids, config.nested_share, rates)
-    n = len(flight.frames)
-    for k, f in enumerate(flight.frames):
-        det = detections.get((f.camera, f.stamp_ns))
-        if det is None:
-            det = Detections(f.stamp_ns, f.camera, np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int32))
-        tracker.update(det)
+    n = len(frames)
+    for k, f in enumerate(frames):
+        tracker.update(detections[(f.camera, f.stamp_ns)])
         progress("tracker", k + 1, n)
     history = tracker.history()
-    return {(f.camera, f.stamp_ns): history[(f.camera, f.stamp_ns)] for f in flight.frames}
+    return {(f.camera, f.stamp_ns): history[(f.camera, f.stamp_ns)] for f in frames}
 
 
 def frame_observations(

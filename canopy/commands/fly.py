@@ -40,12 +40,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="record the flight to DIR/flight.mcap, and its simulation truth to DIR/truth.json",
     )
+    p.add_argument(
+        "--count",
+        action="store_true",
+        help="after landing, count the fruit from the recorded log as the vehicle does (implies --record; "
+        "writes DIR/flight.count/)",
+    )
     p.add_argument("--realtime", action="store_true", help="wall clock instead of the simulated clock")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    from canopy.flight import FlightOptions, run_flight, write_outputs, write_truth
+    from canopy.flight import FlightOptions, count_recorded_flight, run_flight, write_outputs, write_truth
 
     if args.rows < 2 and args.mission is None:
         raise UsageError("--rows must be at least 2: the default mission flies down the gap between rows")
@@ -68,17 +74,19 @@ def main(args: argparse.Namespace) -> int:
         mission=str(args.mission) if args.mission else None,
         obstacles=args.obstacles,
         estimator=args.estimator,
-        rgb=args.rgb or args.record,
-        record=str(args.out / "flight.mcap") if args.record else None,
+        rgb=args.rgb or args.record or args.count,
+        record=str(args.out / "flight.mcap") if args.record or args.count else None,
         realtime=args.realtime,
     )
     try:
         summary, parts = run_flight(opts)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if args.count and not summary["collided"]:
+        summary["count"] = count_recorded_flight(opts.record, parts["scene"].mission)
     write_outputs(args.out, summary, parts)
-    if args.record:  # the truth even of a flight that failed: its log can still be counted and scored
-        write_truth(args.out / "flight.mcap", parts["scene"].orchard, args.out / "truth.json")
+    if opts.record:  # the truth even of a flight that failed: its log can still be counted and scored
+        write_truth(opts.record, parts["scene"].orchard, args.out / "truth.json")
     keys = (
         "collided",
         "mission_complete",
@@ -89,9 +97,11 @@ def main(args: argparse.Namespace) -> int:
         "min_clearance_m",
         "trace_digest",
     )
-    print(json.dumps({k: summary[k] for k in keys}, indent=2))
+    print(json.dumps({k: summary[k] for k in keys + (("count",) if "count" in summary else ())}, indent=2))
     if summary["collided"]:
         raise JobFailed(f"collision: {summary['world'].get('hit')}")
+    if "error" in summary.get("count", {}):
+        raise JobFailed(summary["count"]["error"])
     if not summary["mission_complete"]:
         raise JobFailed(
             f"the mission was not completed (phases {summary['phases']}, see {args.out}/paths.png)"
