@@ -42,6 +42,8 @@ from sim.render import Renderer
 from sim.sensor_actors import CameraStream, RgbCameraActor, SensorSuite, sensor_actors
 from sim.world import World, WorldConfig
 
+RGB_STREAM = "rgb_{}"  # the RGB stream (actor and camera name) of each mission camera
+
 
 @dataclass(frozen=True)
 class FlightOptions:
@@ -173,9 +175,8 @@ def _rendered_sensors(opts: FlightOptions, scene: Scene, world: World) -> dict[s
             stream = CameraStream(
                 cam.width, cam.height, cam.hfov_deg, rate_hz, np.asarray(cam.body_from_camera)
             )
-            sensors[f"rgb_{cam.name}"] = RgbCameraActor(
-                f"rgb_{cam.name}", renderer, world.state_at, stream, suite.lighting
-            )
+            name = RGB_STREAM.format(cam.name)
+            sensors[name] = RgbCameraActor(name, renderer, world.state_at, stream, suite.lighting)
     return sensors
 
 
@@ -283,6 +284,20 @@ def run_flight(opts: FlightOptions, scene: Scene | None = None, extend=None) -> 
     summary = summarize(opts, scene, parts, result, time.perf_counter() - t0)
     parts["scene"] = scene
     return summary, parts
+
+
+def write_truth(log: str | Path, orchard: Orchard, path: str | Path) -> Path:
+    """truth.json for a recorded simulated flight: the orchard's fruit table, the renderer's fruit truth of
+    every recorded frame and the true poses, both read back from the log. For scoring only: counting
+    reads the log, never this."""
+    from actors.reconstruction.flight_log import load_log_truth, truth_to_dict
+    from actors.reconstruction.score import FruitTable
+
+    frames, odometry = load_log_truth(log)
+    table = FruitTable(orchard.fruit_id, orchard.fruit_center, orchard.fruit_radius, orchard.fruit_tree)
+    path = Path(path)
+    path.write_text(json.dumps(truth_to_dict(table, frames, odometry)))
+    return path
 
 
 def write_outputs(out: Path, summary: dict, parts: dict) -> None:

@@ -1,7 +1,7 @@
 """Counting in simulation, end to end: rendered fruit truth as an ideal detector, true odometry.
 
 (a) one small orange tree with 12 fruit, two short passes: exactly 12, precision and recall 1 (CI).
-(b) a row of 5 trees (slow, seed 0; 3 seeds with CANOPY_FULL_ACCEPTANCE=1): within 5%, tree right >= 90%.
+(b) a row of 5 trees (slow, seeds 0, 1 and 2): within 5%, tree right >= 90%.
 Counting gets a FlightData only; the fruit table is used for scoring and a test deletes it.
 """
 
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 
 import numpy as np
 import pycolmap
@@ -63,9 +62,17 @@ def test_canopy_count_cli_with_and_without_the_fruit_table(small_flight, tmp_pat
     out = tmp_path / "count"
     assert main(["count", str(flight_dir), "--out", str(out), "--fruit-radius-m", "0.04"]) == 0
     got = json.loads((out / "count.json").read_text())
-    assert got["count"] == 12 and got["ground_truth"] == 12 and got["error_pct"] == 0.0
-    assert got["precision"] == 1.0 and got["recall"] == 1.0 and got["per_tree"] == {"0": 12}
-    assert "precision 1.000, recall 1.000" in capsys.readouterr().out
+    assert got["count"] == 12 and got["per_tree"] == {"0": 12}
+    sc = got["score"]  # the fair score: no true poses in this truth.json, so aligned is the world frame
+    assert sc["must"] <= 12 <= sc["must"] + sc["either_way"] and sc["fruit_on_trees"] == 12
+    assert sc["trees"] == 1 and sc["trees_in_band"] == 1 and sc["per_tree"][0]["fruit_on_tree"] == 12
+    for frame in ("world", "aligned"):
+        assert sc[frame]["precision"] == 1.0 and sc[frame]["recall"] == 1.0
+    assert sc["aligned"]["trajectory_pairs"] == 0 and not sc["errors"]["missed"] and not sc["errors"]["extra"]
+    assert "ground_truth" not in got and "error_pct" not in got  # one scorer
+    line = capsys.readouterr().out
+    assert f"must {sc['must']}, either way {sc['either_way']}: 12 is in the band" in line
+    assert "aligned precision 1.000, recall 1.000" in line
     model = pycolmap.Reconstruction(str(out / "model"))  # a COLMAP model folder the GUI can open
     assert model.num_points3D() == got["landmarks"] and model.num_reg_images() > 50
     assert (out / "landmarks.ply").read_bytes().startswith(b"ply")
@@ -77,7 +84,7 @@ def test_canopy_count_cli_with_and_without_the_fruit_table(small_flight, tmp_pat
     out2 = tmp_path / "count2"
     assert main(["count", str(flight_dir), "--out", str(out2)]) == 0
     got2 = json.loads((out2 / "count.json").read_text())
-    assert got2["count"] == 12 and "ground_truth" not in got2 and "precision" not in got2
+    assert got2["count"] == 12 and "score" not in got2
 
 
 def test_canopy_count_bad_input(tmp_path, capsys):
@@ -87,6 +94,19 @@ def test_canopy_count_bad_input(tmp_path, capsys):
     (tmp_path / "f" / "flight.json").write_text('{"schema": "canopy.sim_flight/1", "frames": []}')
     assert main(["count", str(tmp_path / "f"), "--out", str(tmp_path / "o")]) == 2
     assert "missing 'cameras'" in capsys.readouterr().err
+    # a truth recorded before the renderer kept visible shares cannot be scored fairly: refused first
+    (tmp_path / "f" / "flight.json").write_text('{"schema": "canopy.flight/1", "cameras": [], "frames": []}')
+    frame = {"stamp_ns": 5, "camera": "left", "fruit_ids": [1], "boxes_xyxy": [[0, 0, 4, 4]]}
+    old = {"fruit": [{"id": 1, "center_m": [0, 0, 1], "radius_m": 0.04, "tree": 0}], "frames": [frame]}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    argv = ["count", str(tmp_path / "f"), "--out", str(tmp_path / "o"), "--truth", str(tmp_path / "old.json")]
+    assert main(argv) == 2
+    assert "--truth" in (err := capsys.readouterr().err) and "visible shares" in err
+    assert main([*argv[:-1], str(tmp_path / "none.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main([*argv, "--depth-of-view", "0"]) == 2
+    assert "--depth-of-view" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 class _Sink(Actor):
@@ -128,11 +148,8 @@ def test_reconstruction_actor_counts_the_flight_from_its_log(small_flight, tmp_p
     assert json.loads((tmp_path / "flight.count" / "count.json").read_text())["count"] == 12
 
 
-ROW_SEEDS = [0, 1, 2] if os.environ.get("CANOPY_FULL_ACCEPTANCE") else [0]
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", ROW_SEEDS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_row_of_five_trees(seed):
     """(b): within 5% of the truth, tree right for >= 90% of matched fruit. Fruit seen in a few frames at a
     narrow angle get their depth from the box size (a prior), which puts them on the right tree and in the

@@ -151,11 +151,13 @@ def small_orange_tree(n_fruit: int = 12, seed: int = 0, offset_m: float = 1.8, z
     return keep_fruit(orch, orch.fruit_id[sorted(chosen)])
 
 
-def row_of_five_flight(seed: int, width: int, height: int, step_m: float, render_images: bool = False):
-    """The counting acceptance's scene (b): a row of 5 orange trees, the out-bound pass through the canopy
-    beside them."""
+def row_of_five_flight(
+    seed: int, width: int, height: int, step_m: float, render_images: bool = False, trees: int = 5
+):
+    """The counting acceptance's scene (b): a row of 5 orange trees (or `trees`), the out-bound pass
+    through the canopy beside them."""
     orch = build_orchard(
-        OrchardLayout(species="orange", trees_per_row=5, tree_spacing_m=2.6, jitter_m=0.2), seed,
+        OrchardLayout(species="orange", trees_per_row=trees, tree_spacing_m=2.6, jitter_m=0.2), seed,
         height_m=2.5, trunk_height_m=0.6,
         fruit_count=25, leaf_density=0.3, ground_margin_m=3.0,
     )  # fmt: skip
