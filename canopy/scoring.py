@@ -27,7 +27,7 @@ def depth_for(mission, default_m: float | None = None) -> float | dict[str, floa
     stream a simulated flight records for it), else `default_m` (else the simulator's)."""
     if mission is not None:
         from actors.reconstruction.score import depth_of_view
-        from canopy.flight import RGB_STREAM
+        from canopy.sim_flight import RGB_STREAM
 
         depth = depth_of_view(mission)
         return {**depth, **{RGB_STREAM.format(name): d for name, d in depth.items()}}
