@@ -24,8 +24,7 @@ Depth images are taken as rectified pinhole images (a RealSense depth stream is)
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -43,18 +42,6 @@ class Pyramid:
     v1: int
     depth_m: float
     normals: np.ndarray
-
-    normals_t: tuple = field(default=(), compare=False, repr=False)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "normals_t", tuple(tuple(float(c) for c in n) for n in self.normals))
-
-    def holds(self, point_c, radius_m: float) -> bool:
-        """`contains` for one point, in plain floats (it runs once per lookup)."""
-        x, y, z = float(point_c[0]), float(point_c[1]), float(point_c[2])
-        if z > self.depth_m - radius_m:
-            return False
-        return all(n[0] * x + n[1] * y + n[2] * z >= radius_m for n in self.normals_t)
 
     def contains(self, points_c: np.ndarray, radius_m: float) -> np.ndarray:
         """Whether balls of `radius_m` around points (N, 3) in the camera frame lie inside."""
@@ -99,136 +86,196 @@ class PyramidSet:
         self._near_tree = None
         self.pyramids: list[Pyramid] = []
         self._by_key: dict[tuple, int] = {}
-        self._table: list[list[np.ndarray]] | None = None
+        self._table: dict[tuple[int, int], np.ndarray] = {(0, 0): self.depth}
+        self._normals: list[np.ndarray] = []  # of self.pyramids, for the batched ball tests
+        self._bases: list[float] = []
         self.grow_attempts = 0
         self.lookups = 0
 
     # -- growing ------------------------------------------------------------------------
-    def _range_min_table(self) -> list[list[np.ndarray]]:
-        """A 2-D sparse table: table[a][b][v, u] is the minimum depth over the 2^a x 2^b block at (v, u),
-        so the minimum over any rectangle is the least of four lookups, whatever depth is required."""
-        if self._table is None:
-            rows = [self.depth]
-            while 2 ** len(rows) <= self.depth.shape[0]:
-                prev, half = rows[-1], 2 ** (len(rows) - 1)
-                rows.append(np.minimum(prev[:-half], prev[half:]))
-            table = []
-            for base in rows:
-                cols = [base]
-                while 2 ** len(cols) <= base.shape[1]:
-                    prev, half = cols[-1], 2 ** (len(cols) - 1)
-                    cols.append(np.minimum(prev[:, :-half], prev[:, half:]))
-                table.append(cols)
-            self._table = table
-        return self._table
+    def _level(self, a: int, b: int) -> np.ndarray:
+        """The sparse-table level (a, b): [v, u] is the minimum depth over the 2^a x 2^b block at (v, u),
+        so the minimum over any rectangle is the least of four lookups. Built on first use: a frame
+        whose pyramids are few needs few levels."""
+        m = self._table.get((a, b))
+        if m is None:
+            if b > 0:
+                prev, half = self._level(a, b - 1), 1 << (b - 1)
+                m = np.minimum(prev[:, :-half], prev[:, half:])
+            else:
+                prev, half = self._level(a - 1, 0), 1 << (a - 1)
+                m = np.minimum(prev[:-half], prev[half:])
+            self._table[(a, b)] = m
+        return m
+
+    def rect_min_many(self, u0, u1, v0, v1) -> np.ndarray:
+        """Minimum depth over pixels [u0, u1] x [v0, v1] (inclusive) of each rectangle: (N,)."""
+        u0, u1, v0, v1 = (np.asarray(x, np.int64) for x in (u0, u1, v0, v1))
+        a = np.frexp(v1 - v0 + 1)[1] - 1  # floor(log2(height)), exact for integers
+        b = np.frexp(u1 - u0 + 1)[1] - 1
+        out = np.empty(len(u0))
+        va, ub = v1 - (1 << a) + 1, u1 - (1 << b) + 1
+        for ab in np.unique(a * 64 + b):
+            sel = np.nonzero(a * 64 + b == ab)[0]
+            m = self._level(int(ab) // 64, int(ab) % 64)
+            s0, s1, t0, t1 = u0[sel], ub[sel], v0[sel], va[sel]
+            out[sel] = np.minimum(np.minimum(m[t0, s0], m[t1, s0]), np.minimum(m[t0, s1], m[t1, s1]))
+        return out
 
     def rect_min(self, u0: int, u1: int, v0: int, v1: int) -> float:
         """Minimum depth over pixels [u0, u1] x [v0, v1] (inclusive)."""
-        t = self._range_min_table()
-        a = (v1 - v0 + 1).bit_length() - 1
-        b = (u1 - u0 + 1).bit_length() - 1
-        m = t[a][b]
-        va, ub = v1 - (1 << a) + 1, u1 - (1 << b) + 1
-        return float(min(m[v0, u0], m[va, u0], m[v0, ub], m[va, ub]))
+        return float(self.rect_min_many([u0], [u1], [v0], [v1])[0])
 
-    def grow(self, u: int, v: int, required_m: float) -> Pyramid | None:
-        """The largest rectangle around pixel (u, v), grown side by side, whose pixels are all at least
-        `required_m` deep; None if the seed itself is nearer."""
-        self.grow_attempts += 1
+    def grow_many(self, us, vs, required_m) -> list[Pyramid | None]:
+        """For each seed pixel (u, v), the largest rectangle around it, grown side by side, whose pixels
+        are all at least `required_m` deep; None where the seed itself is nearer. The seeds are grown
+        together, each exactly as it would be alone."""
+        us, vs = np.asarray(us, np.int64), np.asarray(vs, np.int64)
+        req = np.asarray(required_m, float)
+        self.grow_attempts += len(us)
         w, h = self.k.width, self.k.height
-        if self.depth[v, u] < required_m:
-            return None
-        rect_min = self.rect_min
-        rect = [u, u, v, v]  # u0, u1, v0, v1
-        steps = [self.initial_step_px] * 4
-        while any(steps):
+        out: list[Pyramid | None] = [None] * len(us)
+        live = np.nonzero(self.depth[vs, us] >= req)[0]
+        if not len(live):
+            return out
+        rect = np.stack([us[live], us[live], vs[live], vs[live]], axis=1)  # u0, u1, v0, v1
+        need = req[live]
+        steps = np.full((len(live), 4), self.initial_step_px, np.int64)
+        while steps.any():
             for side in range(4):
-                s = steps[side]
-                if s == 0:
+                idx = np.nonzero(steps[:, side] > 0)[0]
+                if not len(idx):
                     continue
-                u0, u1, v0, v1 = rect
+                s = steps[idx, side]
+                u0, u1, v0, v1 = rect[idx].T
                 if side == 0:
-                    n = min(s, u0)
+                    n = np.minimum(s, u0)
                     strip = (u0 - n, u0 - 1, v0, v1)
                 elif side == 1:
-                    n = min(s, w - 1 - u1)
+                    n = np.minimum(s, w - 1 - u1)
                     strip = (u1 + 1, u1 + n, v0, v1)
                 elif side == 2:
-                    n = min(s, v0)
+                    n = np.minimum(s, v0)
                     strip = (u0, u1, v0 - n, v0 - 1)
                 else:
-                    n = min(s, h - 1 - v1)
+                    n = np.minimum(s, h - 1 - v1)
                     strip = (u0, u1, v1 + 1, v1 + n)
-                if n == 0:
-                    steps[side] = 0
+                edge = n == 0
+                steps[idx[edge], side] = 0
+                go = ~edge
+                idx, n = idx[go], n[go]
+                if not len(idx):
                     continue
-                if rect_min(*strip) >= required_m:
-                    if side == 0:
-                        rect[0] -= n
-                    elif side == 1:
-                        rect[1] += n
-                    elif side == 2:
-                        rect[2] -= n
-                    else:
-                        rect[3] += n
-                else:
-                    steps[side] = s // 2
-        u0, u1, v0, v1 = rect
-        base = rect_min(u0, u1, v0, v1)
+                free = self.rect_min_many(*(x[go] for x in strip)) >= need[idx]
+                sign = -1 if side in (0, 2) else 1
+                col = (0, 1, 2, 3)[side]
+                rect[idx[free], col] += sign * n[free]
+                steps[idx[~free], side] //= 2
+        u0, u1, v0, v1 = rect.T
+        base = self.rect_min_many(u0, u1, v0, v1)
         k = self.k
         a_l, a_r = (u0 - 0.5 - k.cx) / k.fx, (u1 + 0.5 - k.cx) / k.fx
         b_t, b_b = (v0 - 0.5 - k.cy) / k.fy, (v1 + 0.5 - k.cy) / k.fy
-        normals = np.array([[1.0, 0.0, -a_l], [-1.0, 0.0, a_r], [0.0, 1.0, -b_t], [0.0, -1.0, b_b]])
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-        return Pyramid(u0, u1, v0, v1, base, normals)
+        one, zero = np.ones(len(u0)), np.zeros(len(u0))
+        normals = np.stack(
+            [
+                np.stack([one, zero, -a_l], 1),
+                np.stack([-one, zero, a_r], 1),
+                np.stack([zero, one, -b_t], 1),
+                np.stack([zero, -one, b_b], 1),
+            ],
+            axis=1,
+        )  # (N, 4, 3)
+        normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+        for j, i in enumerate(live):
+            out[i] = Pyramid(int(u0[j]), int(u1[j]), int(v0[j]), int(v1[j]), float(base[j]), normals[j])
+        return out
+
+    def grow(self, u: int, v: int, required_m: float) -> Pyramid | None:
+        """`grow_many` for one seed."""
+        return self.grow_many([u], [v], [required_m])[0]
 
     # -- lookup -------------------------------------------------------------------------
-    def pixel_of(self, point_c: np.ndarray) -> tuple[int, int] | None:
-        x, y, z = (float(c) for c in point_c)
-        if not z > 1e-6:
-            return None
-        u = self.k.fx * x / z + self.k.cx
-        v = self.k.fy * y / z + self.k.cy
-        ui, vi = int(math.floor(u + 0.5)), int(math.floor(v + 0.5))
-        if not (0 <= ui < self.k.width and 0 <= vi < self.k.height):
-            return None
-        return ui, vi
+    def pixels_of(self, points_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest pixel (u, v) of each point (N, 3) and whether it is in front of the camera and in view."""
+        x, y, z = points_c[:, 0], points_c[:, 1], points_c[:, 2]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = np.floor(self.k.fx * x / zs + self.k.cx + 0.5)
+        v = np.floor(self.k.fy * y / zs + self.k.cy + 0.5)
+        ok = front & (u >= 0) & (u < self.k.width) & (v >= 0) & (v < self.k.height)
+        return np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64), ok
 
-    def _cached(self, key: tuple, u: int, v: int, required_m: float) -> int:
-        idx = self._by_key.get(key)
-        if idx is None:
-            pyr = self.grow(u, v, required_m)
-            if pyr is None:
-                idx = -1
-            else:
-                idx = len(self.pyramids)
-                self.pyramids.append(pyr)
-            self._by_key[key] = idx
-        return idx
+    def _cached_many(self, keys: list, us: np.ndarray, vs: np.ndarray, reqs: list) -> np.ndarray:
+        """Index of the pyramid cached under each key (-1: none could be grown), growing the missing."""
+        new = {}
+        for j, key in enumerate(keys):
+            if key not in self._by_key and key not in new:
+                new[key] = j
+        if new:
+            js = list(new.values())
+            grown = self.grow_many(us[js], vs[js], [reqs[j] for j in js])
+            for key, pyr in zip(new, grown):
+                if pyr is None:
+                    self._by_key[key] = -1
+                else:
+                    self._by_key[key] = len(self.pyramids)
+                    self.pyramids.append(pyr)
+                    self._normals.append(pyr.normals)
+                    self._bases.append(pyr.depth_m)
+        return np.array([self._by_key[key] for key in keys], dtype=np.int64)
+
+    def _holds(self, idx: np.ndarray, points_c: np.ndarray) -> np.ndarray:
+        """Whether pyramid idx[i] (>= 0) holds the vehicle ball at points_c[i]."""
+        r = self.radius_m
+        normals = np.asarray(self._normals)[idx]  # (N, 4, 3)
+        base = np.asarray(self._bases)[idx]
+        x, y, z = points_c[:, None, 0], points_c[:, None, 1], points_c[:, None, 2]
+        lateral = normals[:, :, 0] * x + normals[:, :, 1] * y + normals[:, :, 2] * z
+        return (z[:, 0] <= base - r) & (lateral >= r).all(axis=1)
+
+    def lookup_many(self, points_c: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
+        """Index of a pyramid holding the vehicle ball at each point (N, 3) (camera frame), or -1; never
+        the one in `exclude`. Each point's answer is the same whatever else is looked up with it."""
+        pts = np.atleast_2d(np.asarray(points_c, float))
+        n = len(pts)
+        exclude = np.full(n, -1) if exclude is None else np.asarray(exclude)
+        self.lookups += n
+        found = np.full(n, -1, np.int64)
+        u, v, ok = self.pixels_of(pts)
+        todo = np.nonzero(ok)[0]
+        z = pts[:, 2]
+        r = self.radius_m
+        w, h = self.k.width, self.k.height
+        # coarse to fine: a shared pyramid for the block and depth bin, then one for the pixel itself
+        for b, bin_m in self.levels:
+            if not len(todo):
+                return found
+            bu, bv, bz = u[todo] // b, v[todo] // b, np.floor_divide(z[todo], bin_m).astype(np.int64)
+            cu = np.minimum(bu * b + b // 2, w - 1)
+            cv = np.minimum(bv * b + b // 2, h - 1)
+            keys = [(b, x0, x1, x2) for x0, x1, x2 in zip(bu.tolist(), bv.tolist(), bz.tolist())]
+            reqs = [round((key[3] + 1) * bin_m + r, 6) for key in keys]
+            todo = self._settle(todo, self._cached_many(keys, cu, cv, reqs), pts, exclude, found)
+        if len(todo):
+            reqc = np.ceil((z[todo] + r) * 100.0 - 1e-9) / 100.0
+            cents = np.round(reqc * 100).astype(np.int64).tolist()
+            keys = [("pixel", a, c, d) for a, c, d in zip(u[todo].tolist(), v[todo].tolist(), cents)]
+            self._settle(todo, self._cached_many(keys, u[todo], v[todo], reqc.tolist()), pts, exclude, found)
+        return found
+
+    def _settle(self, todo, idx, pts, exclude, found) -> np.ndarray:
+        """Record the candidate pyramids that hold their points; return the points still without one."""
+        cand = (idx >= 0) & (idx != exclude[todo])
+        good = np.zeros(len(todo), bool)
+        if cand.any():
+            good[cand] = self._holds(idx[cand], pts[todo[cand]])
+        found[todo[good]] = idx[good]
+        return todo[~good]
 
     def lookup(self, point_c: np.ndarray, exclude: int = -1) -> int:
         """Index of a pyramid holding the vehicle ball at `point_c` (camera frame), or -1."""
-        self.lookups += 1
-        pix = self.pixel_of(point_c)
-        if pix is None:
-            return -1
-        u, v = pix
-        z = float(point_c[2])
-        r = self.radius_m
-        # coarse to fine: a shared pyramid for the block and depth bin, then one for the pixel itself
-        for b, bin_m in self.levels:
-            bu, bv, bz = u // b, v // b, int(z // bin_m)
-            cu = min(bu * b + b // 2, self.k.width - 1)
-            cv = min(bv * b + b // 2, self.k.height - 1)
-            req = round((bz + 1) * bin_m + r, 6)
-            idx = self._cached((b, bu, bv, bz), cu, cv, req)
-            if idx >= 0 and idx != exclude and self.pyramids[idx].holds(point_c, r):
-                return idx
-        req = math.ceil((z + r) * 100.0 - 1e-9) / 100.0
-        idx = self._cached(("pixel", u, v, int(round(req * 100))), u, v, req)
-        if idx >= 0 and idx != exclude and self.pyramids[idx].holds(point_c, r):
-            return idx
-        return -1
+        return int(self.lookup_many(np.asarray(point_c, float)[None], np.array([exclude]))[0])
 
     # -- the near field -----------------------------------------------------------------
     def _near_points(self):
@@ -266,9 +313,12 @@ class PyramidSet:
         ok = in_view.all(axis=1)
         tree = self._near_points()
         if tree is not None and ok.any():
-            dist, _ = tree.query(pos[ok].reshape(-1, 3))
+            need = self.radius_m + 0.5 * gap[ok]
+            # only whether a point lies within `need` matters: a bounded query returns inf beyond it
+            # (exact below), and stops searching far branches of the tree
+            dist, _ = tree.query(pos[ok].reshape(-1, 3), distance_upper_bound=float(need.max()))
             dist = dist.reshape(-1, self.near_samples).min(axis=1)
-            ok[ok] = dist >= self.radius_m + 0.5 * gap[ok]
+            ok[ok] = dist >= need
         return ok
 
     # -- trajectories -------------------------------------------------------------------
@@ -315,7 +365,7 @@ class PyramidSet:
             pos = np.stack([polyval(c[:, i, :], ends) for i in range(3)], axis=1)  # (P, 3, 2)
             deep_is_b = pos[:, 2, 1] >= pos[:, 2, 0]
             deep = np.where(deep_is_b[:, None], pos[:, :, 1], pos[:, :, 0])
-            pyr = np.array([self.lookup(deep[i], int(parent[i])) for i in range(len(k))], dtype=int)
+            pyr = self.lookup_many(deep, parent)
             none = pyr < 0
             failed[k[none]] = True
             keep = ~none
