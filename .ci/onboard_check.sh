@@ -92,5 +92,14 @@ lm = triangulate_known_poses(frames, {"cam": intr}, TriangulationConfig(backend=
 err = [float(np.linalg.norm(x - pts[key[1]])) for x, key in zip(lm.xyz, lm.keys)]
 if len(lm) != len(pts) or max(err) > 0.02:
     sys.exit(f"onboard check: opencv triangulation gave {len(lm)} of {len(pts)} points, errors {err}")
+# The planner's compiled kernel (numba, a core dependency) builds and runs here: a free left half at
+# 5 m and a wall at 2 m on the right; a pyramid grown for 3 m from the left half stops at the wall.
+from actors.planner.pyramids import PyramidSet
+
+depth = np.full((120, 160), 5.0)
+depth[:, 80:] = 2.0
+pyr = PyramidSet(depth, CameraIntrinsics(160, 120, 80.0, 80.0, 79.5, 59.5), 0.35).grow(40, 60, 3.0)
+if pyr is None or (pyr.u0, pyr.u1, pyr.v0, pyr.v1, pyr.depth_m) != (0, 79, 0, 119, 5.0):
+    sys.exit(f"onboard check: the planner's pyramid growth gave {pyr}")
 print("onboard check: ok (core dependencies only)")
 PY

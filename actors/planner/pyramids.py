@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from actors.messages import CameraIntrinsics
@@ -86,93 +87,25 @@ class PyramidSet:
         self._near_tree = None
         self.pyramids: list[Pyramid] = []
         self._by_key: dict[tuple, int] = {}
-        self._table: dict[tuple[int, int], np.ndarray] = {(0, 0): self.depth}
         self._normals: list[np.ndarray] = []  # of self.pyramids, for the batched ball tests
         self._bases: list[float] = []
         self.grow_attempts = 0
         self.lookups = 0
+        self.pyramid_tests = 0  # trajectory pieces tested against a pyramid (RAPPIDS' collision checks)
 
     # -- growing ------------------------------------------------------------------------
-    def _level(self, a: int, b: int) -> np.ndarray:
-        """The sparse-table level (a, b): [v, u] is the minimum depth over the 2^a x 2^b block at (v, u),
-        so the minimum over any rectangle is the least of four lookups. Built on first use: a frame
-        whose pyramids are few needs few levels."""
-        m = self._table.get((a, b))
-        if m is None:
-            if b > 0:
-                prev, half = self._level(a, b - 1), 1 << (b - 1)
-                m = np.minimum(prev[:, :-half], prev[:, half:])
-            else:
-                prev, half = self._level(a - 1, 0), 1 << (a - 1)
-                m = np.minimum(prev[:-half], prev[half:])
-            self._table[(a, b)] = m
-        return m
-
-    def rect_min_many(self, u0, u1, v0, v1) -> np.ndarray:
-        """Minimum depth over pixels [u0, u1] x [v0, v1] (inclusive) of each rectangle: (N,)."""
-        u0, u1, v0, v1 = (np.asarray(x, np.int64) for x in (u0, u1, v0, v1))
-        a = np.frexp(v1 - v0 + 1)[1] - 1  # floor(log2(height)), exact for integers
-        b = np.frexp(u1 - u0 + 1)[1] - 1
-        out = np.empty(len(u0))
-        va, ub = v1 - (1 << a) + 1, u1 - (1 << b) + 1
-        for ab in np.unique(a * 64 + b):
-            sel = np.nonzero(a * 64 + b == ab)[0]
-            m = self._level(int(ab) // 64, int(ab) % 64)
-            s0, s1, t0, t1 = u0[sel], ub[sel], v0[sel], va[sel]
-            out[sel] = np.minimum(np.minimum(m[t0, s0], m[t1, s0]), np.minimum(m[t0, s1], m[t1, s1]))
-        return out
-
-    def rect_min(self, u0: int, u1: int, v0: int, v1: int) -> float:
-        """Minimum depth over pixels [u0, u1] x [v0, v1] (inclusive)."""
-        return float(self.rect_min_many([u0], [u1], [v0], [v1])[0])
-
     def grow_many(self, us, vs, required_m) -> list[Pyramid | None]:
         """For each seed pixel (u, v), the largest rectangle around it, grown side by side, whose pixels
-        are all at least `required_m` deep; None where the seed itself is nearer. The seeds are grown
-        together, each exactly as it would be alone."""
+        are all at least `required_m` deep; None where the seed itself is nearer."""
         us, vs = np.asarray(us, np.int64), np.asarray(vs, np.int64)
         req = np.asarray(required_m, float)
         self.grow_attempts += len(us)
-        w, h = self.k.width, self.k.height
+        rect, base, ok = _grow_rects(self.depth, us, vs, req, self.initial_step_px)
         out: list[Pyramid | None] = [None] * len(us)
-        live = np.nonzero(self.depth[vs, us] >= req)[0]
+        live = np.nonzero(ok)[0]
         if not len(live):
             return out
-        rect = np.stack([us[live], us[live], vs[live], vs[live]], axis=1)  # u0, u1, v0, v1
-        need = req[live]
-        steps = np.full((len(live), 4), self.initial_step_px, np.int64)
-        while steps.any():
-            for side in range(4):
-                idx = np.nonzero(steps[:, side] > 0)[0]
-                if not len(idx):
-                    continue
-                s = steps[idx, side]
-                u0, u1, v0, v1 = rect[idx].T
-                if side == 0:
-                    n = np.minimum(s, u0)
-                    strip = (u0 - n, u0 - 1, v0, v1)
-                elif side == 1:
-                    n = np.minimum(s, w - 1 - u1)
-                    strip = (u1 + 1, u1 + n, v0, v1)
-                elif side == 2:
-                    n = np.minimum(s, v0)
-                    strip = (u0, u1, v0 - n, v0 - 1)
-                else:
-                    n = np.minimum(s, h - 1 - v1)
-                    strip = (u0, u1, v1 + 1, v1 + n)
-                edge = n == 0
-                steps[idx[edge], side] = 0
-                go = ~edge
-                idx, n = idx[go], n[go]
-                if not len(idx):
-                    continue
-                free = self.rect_min_many(*(x[go] for x in strip)) >= need[idx]
-                sign = -1 if side in (0, 2) else 1
-                col = (0, 1, 2, 3)[side]
-                rect[idx[free], col] += sign * n[free]
-                steps[idx[~free], side] //= 2
-        u0, u1, v0, v1 = rect.T
-        base = self.rect_min_many(u0, u1, v0, v1)
+        u0, u1, v0, v1 = rect[live].T
         k = self.k
         a_l, a_r = (u0 - 0.5 - k.cx) / k.fx, (u1 + 0.5 - k.cx) / k.fx
         b_t, b_b = (v0 - 0.5 - k.cy) / k.fy, (v1 + 0.5 - k.cy) / k.fy
@@ -188,7 +121,7 @@ class PyramidSet:
         )  # (N, 4, 3)
         normals /= np.linalg.norm(normals, axis=2, keepdims=True)
         for j, i in enumerate(live):
-            out[i] = Pyramid(int(u0[j]), int(u1[j]), int(v0[j]), int(v1[j]), float(base[j]), normals[j])
+            out[i] = Pyramid(int(u0[j]), int(u1[j]), int(v0[j]), int(v1[j]), float(base[i]), normals[j])
         return out
 
     def grow(self, u: int, v: int, required_m: float) -> Pyramid | None:
@@ -372,7 +305,8 @@ class PyramidSet:
             k, ta, tb, pyr, c, deep_is_b = k[keep], ta[keep], tb[keep], pyr[keep], c[keep], deep_is_b[keep]
             if not len(k):
                 break
-            normals = np.stack([self.pyramids[i].normals for i in pyr])  # (P, 4, 3)
+            self.pyramid_tests += len(k)
+            normals = np.asarray(self._normals)[pyr]  # (P, 4, 3)
             dist = np.einsum("pfa,pad->pfd", normals, c)  # (P, 4, D)
             dist[:, :, 0] -= r
             dflat = dist.reshape(-1, dist.shape[-1])
@@ -486,3 +420,68 @@ def world_to_camera(coeffs_w: np.ndarray, world_from_camera: np.ndarray) -> np.n
     c = np.einsum("ji,kjd->kid", r, coeffs_w)  # R^T applied to each coefficient vector
     c[:, :, 0] -= r.T @ t
     return c
+
+
+# Growing is a sequence of small dependent rectangle tests per seed (each side's step halves on a
+# blocked strip, and the sides take turns, so one side's growth changes the next side's strip): there is
+# no batch of independent work for numpy to take, and in Python it was most of a frame's planning time.
+# numba (LLVM; wheels for x86-64 and aarch64, so it installs on the vehicle) compiles the plain loop.
+@numba.njit(cache=True, nogil=True)
+def _all_at_least(depth, u0, u1, v0, v1, required):
+    for v in range(v0, v1 + 1):
+        for u in range(u0, u1 + 1):
+            if depth[v, u] < required:
+                return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow_rects(depth, us, vs, required, initial_step):
+    """Per seed: the grown rectangle (u0, u1, v0, v1), the least depth in it, whether the seed was deep
+    enough to grow at all."""
+    h, w = depth.shape
+    n = len(us)
+    rect = np.zeros((n, 4), np.int64)
+    base = np.zeros(n)
+    ok = np.zeros(n, np.bool_)
+    steps = np.zeros(4, np.int64)
+    for i in range(n):
+        u, v, req = us[i], vs[i], required[i]
+        if depth[v, u] < req:
+            continue
+        ok[i] = True
+        u0, u1, v0, v1 = u, u, v, v
+        steps[:] = initial_step
+        while steps.any():
+            for side in range(4):
+                s = steps[side]
+                if s == 0:
+                    continue
+                if side == 0:
+                    m = min(s, u0)
+                    free = m > 0 and _all_at_least(depth, u0 - m, u0 - 1, v0, v1, req)
+                elif side == 1:
+                    m = min(s, w - 1 - u1)
+                    free = m > 0 and _all_at_least(depth, u1 + 1, u1 + m, v0, v1, req)
+                elif side == 2:
+                    m = min(s, v0)
+                    free = m > 0 and _all_at_least(depth, u0, u1, v0 - m, v0 - 1, req)
+                else:
+                    m = min(s, h - 1 - v1)
+                    free = m > 0 and _all_at_least(depth, u0, u1, v1 + 1, v1 + m, req)
+                if m == 0:
+                    steps[side] = 0
+                elif free:
+                    if side == 0:
+                        u0 -= m
+                    elif side == 1:
+                        u1 += m
+                    elif side == 2:
+                        v0 -= m
+                    else:
+                        v1 += m
+                else:
+                    steps[side] = s // 2
+        rect[i, 0], rect[i, 1], rect[i, 2], rect[i, 3] = u0, u1, v0, v1
+        base[i] = depth[v0 : v1 + 1, u0 : u1 + 1].min()
+    return rect, base, ok

@@ -61,6 +61,9 @@ class _Tally:
 
     candidates: int = 0
     fast_s: float = 0.0
+    select_s: float = 0.0  # pyramid set and selection: what the collision checks are counted over
+    pyramid_tests: int = 0
+    select_checks: int = 0
     naive_s: float = 0.0
     pyramids_fast: list[int] = field(default_factory=list)
     pyramids_naive: list[int] = field(default_factory=list)
@@ -88,12 +91,18 @@ def _compare_selection(fi: int, frame, k: CameraIntrinsics, cfg: PlannerConfig, 
     goals, durs = sample_goals(rng, n_cand, k, cam, cfg, path.lookahead(p, cfg.lookahead_m))
     # vectorised: all primitives and costs at once, checks on chunks in order of cost
     t0 = time.perf_counter()
-    pyr = _pyramids(depth, k, cfg)
     prims = min_jerk(p, v, np.zeros(3), goals, durs)
     beyond = open_beyond(goals, depth, k, cam, cfg.invalid_depth_m)
     costs = candidate_costs(prims, path, cfg, beyond)
-    i_fast = select(prims, costs, pyr, cam, cfg, PlanStats())
-    tally.fast_s += time.perf_counter() - t0
+    t1 = time.perf_counter()
+    pyr = _pyramids(depth, k, cfg)
+    stats = PlanStats()
+    i_fast = select(prims, costs, pyr, cam, cfg, stats)
+    t2 = time.perf_counter()
+    tally.fast_s += t2 - t0
+    tally.select_s += t2 - t1
+    tally.pyramid_tests += pyr.pyramid_tests
+    tally.select_checks += stats.collision_checks
     tally.pyramids_fast.append(len(pyr.pyramids))
     # naive: the same work one candidate at a time
     t0 = time.perf_counter()
@@ -154,7 +163,13 @@ def _rows(figures: dict, k: CameraIntrinsics) -> list[tuple[str, str, str]]:
         (
             "collision checks / s",
             f"{figures['collision_checks_per_s']:,.0f}",
-            f"one at a time {figures['collision_checks_per_s_one_at_a_time']:,.0f}",
+            f"candidates checked per s of selection (pyramids grown in it); "
+            f"{figures['pyramid_tests_per_s']:,.0f} piece-pyramid tests / s",
+        ),
+        (
+            "candidates collision-checked / s",
+            f"{figures['candidates_checked_per_s']:,.0f}",
+            f"one at a time {figures['candidates_checked_per_s_one_at_a_time']:,.0f}, same verdicts",
         ),
         (
             "pyramids / frame",
@@ -164,7 +179,9 @@ def _rows(figures: dict, k: CameraIntrinsics) -> list[tuple[str, str, str]]:
         (
             "depth frame -> trajectory (ms)",
             f"{figures['frame_to_trajectory_ms_median']:.1f} median",
-            f"p95 {figures['frame_to_trajectory_ms_p95']:.1f}; {k.width}x{k.height}, "
+            f"p95 {figures['frame_to_trajectory_ms_p95']:.1f}, "
+            f"p99 {figures['frame_to_trajectory_ms_p99']:.1f}; "
+            f"{k.width}x{k.height}, "
             f"{figures['candidates_per_frame']} candidates",
         ),
         ("frames with a trajectory", f"{figures['frames_with_a_trajectory']}/{figures['frames']}", ""),
@@ -192,14 +209,20 @@ def run(quick: bool = False) -> BenchResult:
         "candidates_per_s": tally.candidates / tally.fast_s,
         "candidates_per_s_naive": tally.candidates / tally.naive_s,
         "speedup": (tally.candidates / tally.fast_s) / (tally.candidates / tally.naive_s),
-        "collision_checks_per_s": tally.checks / tally.check_fast_s,
-        "collision_checks_per_s_one_at_a_time": tally.checks / tally.check_naive_s,
+        "collision_checks_per_s": tally.select_checks / tally.select_s,
+        "collision_checks": tally.select_checks,
+        "pyramid_tests_per_s": tally.pyramid_tests / tally.select_s,
+        "selection_s": tally.select_s,
+        "candidates_checked_per_s": tally.checks / tally.check_fast_s,
+        "candidates_checked_per_s_one_at_a_time": tally.checks / tally.check_naive_s,
         "pyramids_per_frame": float(np.mean(tally.pyramids_fast)),
         "pyramids_per_frame_median": float(np.median(tally.pyramids_fast)),
         "pyramids_per_frame_naive": float(np.mean(tally.pyramids_naive)),
         "frames_with_a_trajectory": int(tally.chosen_found),
         "frame_to_trajectory_ms_median": float(np.median(lat)),
         "frame_to_trajectory_ms_p95": float(np.percentile(lat, 95)),
+        "frame_to_trajectory_ms_p99": float(np.percentile(lat, 99)),
+        "frame_to_trajectory_ms_max": float(lat.max()),
         "same_choices": True,
     }
     return BenchResult(figures, _rows(figures, k))
