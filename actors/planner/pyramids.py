@@ -246,12 +246,7 @@ class PyramidSet:
         ok = in_view.all(axis=1)
         tree = self._near_points()
         if tree is not None and ok.any():
-            need = self.radius_m + 0.5 * gap[ok]
-            # only whether a point lies within `need` matters: a bounded query returns inf beyond it
-            # (exact below), and stops searching far branches of the tree
-            dist, _ = tree.query(pos[ok].reshape(-1, 3), distance_upper_bound=float(need.max()))
-            dist = dist.reshape(-1, self.near_samples).min(axis=1)
-            ok[ok] = dist >= need
+            ok[ok] = _clear_of(tree, pos[ok], self.radius_m + 0.5 * gap[ok])
         return ok
 
     # -- trajectories -------------------------------------------------------------------
@@ -337,6 +332,29 @@ class PyramidSet:
             good = ~bad
             k, ta, tb, parent = ko[good], new_ta[good], new_tb[good], po[good]
         return ~failed
+
+
+def _clear_of(tree, pos: np.ndarray, need: np.ndarray, stride: int = 8) -> np.ndarray:
+    """Whether every sample pos[k, j] (K, S, 3) is at least need[k] from every point in the k-d tree.
+
+    Only whether a point lies within `need` matters, so queries are bounded (inf beyond the bound,
+    exact below it), and made first at every `stride`-th sample only: a sample is at least as far as
+    its anchor's distance minus the gap between the two, which settles most trajectories either way;
+    the rest are queried at every sample."""
+    k_n, s_n, _ = pos.shape
+    anchors = np.unique(np.append(np.arange(0, s_n, stride), s_n - 1))
+    nearest = np.abs(np.arange(s_n)[:, None] - anchors[None, :]).argmin(axis=1)  # (S,) into anchors
+    slack = np.linalg.norm(pos - pos[:, anchors[nearest]], axis=2)  # (K, S)
+    bound = float(need.max() + slack.max())
+    d_anchor, _ = tree.query(pos[:, anchors].reshape(-1, 3), distance_upper_bound=bound)
+    d_anchor = d_anchor.reshape(k_n, len(anchors))
+    hit = (d_anchor < need[:, None]).any(axis=1)
+    clear = ~hit & (d_anchor[:, nearest] - slack >= need[:, None]).all(axis=1)
+    rest = np.nonzero(~hit & ~clear)[0]
+    if len(rest):
+        d, _ = tree.query(pos[rest].reshape(-1, 3), distance_upper_bound=float(need[rest].max()))
+        clear[rest] = d.reshape(len(rest), s_n).min(axis=1) >= need[rest]
+    return clear
 
 
 def _depth_monotone_pieces(
