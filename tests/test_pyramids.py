@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from actors.frames import body_from_camera
@@ -265,3 +267,85 @@ def test_sideways_passes_by_a_pole_are_sound():
             bad += scene.distance(prims.take(i).position(t[None])[0].T).min() < 0.35 - 1e-6
     assert checked > 50
     assert bad == 0
+
+
+def _random_depth(seed: int) -> np.ndarray:
+    """A background at 2-6 m with random boxes nearer or farther, and some invalid pixels."""
+    rng = np.random.default_rng(seed)
+    depth = np.full((K.height, K.width), rng.uniform(2.0, 6.0))
+    for _ in range(rng.integers(0, 8)):
+        u0, v0 = rng.integers(0, K.width), rng.integers(0, K.height)
+        du, dv = rng.integers(1, 60), rng.integers(1, 60)
+        depth[v0 : v0 + dv, u0 : u0 + du] = rng.uniform(0.5, 6.0)
+    depth[rng.random(depth.shape) < rng.uniform(0.0, 0.01)] = 0.0
+    return depth
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    u=st.integers(0, K.width - 1),
+    v=st.integers(0, K.height - 1),
+    required=st.floats(0.5, 6.5),
+)
+def test_grown_pyramid_is_free_and_maximal_against_brute_force(seed, u, v, required):
+    """Every pixel of the grown rectangle is at least the required depth, the base is its least depth,
+    and no side can take one more row or column of pixels (or it is at the image's edge)."""
+    depth = _random_depth(seed)
+    pyr = PyramidSet(depth, K, R).grow(u, v, required)
+    if depth[v, u] < required:
+        assert pyr is None
+        return
+    rect = depth[pyr.v0 : pyr.v1 + 1, pyr.u0 : pyr.u1 + 1]
+    assert rect.min() >= required and pyr.depth_m == rect.min()
+    assert pyr.u0 <= u <= pyr.u1 and pyr.v0 <= v <= pyr.v1
+    assert pyr.u0 == 0 or depth[pyr.v0 : pyr.v1 + 1, pyr.u0 - 1].min() < required
+    assert pyr.u1 == K.width - 1 or depth[pyr.v0 : pyr.v1 + 1, pyr.u1 + 1].min() < required
+    assert pyr.v0 == 0 or depth[pyr.v0 - 1, pyr.u0 : pyr.u1 + 1].min() < required
+    assert pyr.v1 == K.height - 1 or depth[pyr.v1 + 1, pyr.u0 : pyr.u1 + 1].min() < required
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(1, 40), remembered=st.booleans())
+def test_batched_collision_checks_agree_with_one_candidate_at_a_time(seed, m, remembered):
+    """The batched check (pyramids grown and looked up for many pieces at once, near-field clearance
+    settled at anchor samples first) gives each trajectory the verdict it gets checked alone, on a fresh
+    pyramid set, on random depth images, trajectories and remembered points."""
+    rng = np.random.default_rng(seed)
+    depth = _random_depth(seed)
+    prims = _trajectories(rng, m)
+    t0 = start_exit_time(prims.coeffs, prims.duration_s, START_FREE)
+    c = world_to_camera(prims.coeffs, WORLD_FROM_CAMERA)
+    mem = rng.uniform([-1.5, -1.0, 0.2], [1.5, 1.0, 1.6], (rng.integers(1, 200), 3)) if remembered else None
+    batched = PyramidSet(depth, K, R, near_depth_m=NEAR, remembered_points_c=mem)
+    got = batched.trajectories_free(c, t0, prims.duration_s)
+    for i in range(m):
+        alone = PyramidSet(depth, K, R, near_depth_m=NEAR, remembered_points_c=mem)
+        assert got[i] == alone.trajectories_free(c[i : i + 1], t0[i : i + 1], prims.duration_s[i : i + 1])[0]
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(1, 60))
+def test_near_field_clearance_matches_every_sample_queried(seed, m):
+    """Near-field verdicts (clearance settled at anchor samples where it can be) against the plain rule:
+    the nearest surface point of every sample, unbounded, at least the radius plus half the largest gap."""
+    rng = np.random.default_rng(seed)
+    depth = _random_depth(seed) * rng.uniform(0.2, 1.0)  # near surfaces, so that the test bites
+    prims = _trajectories(rng, m)
+    c = world_to_camera(prims.coeffs, WORLD_FROM_CAMERA)
+    t_from = start_exit_time(prims.coeffs, prims.duration_s, START_FREE)
+    t_to = np.minimum(t_from + rng.uniform(0.05, 1.0, m), prims.duration_s)
+    pyr = PyramidSet(depth, K, R, near_depth_m=NEAR)
+    got = pyr.near_free(c, t_from, t_to)
+    v, u = np.nonzero((depth > 0) & (depth <= NEAR + R + 0.2))
+    z = depth[v, u]
+    pts = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=1)
+    for i in range(m):
+        t = np.linspace(t_from[i], t_to[i], pyr.near_samples)
+        pos = np.stack([np.polyval(c[i, a, ::-1], t) for a in range(3)], axis=1)
+        uu, vv = K.fx * pos[:, 0] / pos[:, 2] + K.cx, K.fy * pos[:, 1] / pos[:, 2] + K.cy
+        in_view = (pos[:, 2] > 1e-3) & (uu >= -0.5) & (uu <= K.width - 0.5) & (vv >= -0.5)
+        in_view &= vv <= K.height - 0.5
+        gap = np.linalg.norm(np.diff(pos, axis=0), axis=1).max()
+        clear = len(pts) == 0 or cKDTree(pts).query(pos)[0].min() >= R + 0.5 * gap
+        assert got[i] == (bool(in_view.all()) and clear)
