@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from actors.planner.feasibility import InputLimits, input_feasible, max_speed
-from actors.planner.polyroots import interval_min, interval_roots
+from actors.planner.feasibility import InputLimits, input_feasible, max_speed, speed_feasible
+from actors.planner.polyroots import interval_min, interval_nonneg, interval_roots
 from actors.trajectory import END_BRAKE, END_FREE, END_FREE_VELOCITY, END_REST, min_jerk
 
 
@@ -143,6 +145,33 @@ def test_max_speed_matches_dense_sampling():
     got = max_speed(pr)
     assert np.all(got >= dense - 1e-9)
     np.testing.assert_allclose(got, dense, rtol=1e-6)
+
+
+def test_speed_feasible_agrees_with_max_speed():
+    rng = np.random.default_rng(8)
+    pr = min_jerk(*_random_batch(rng, 300))
+    top = max_speed(pr)
+    limit = float(np.median(top))
+    got = speed_feasible(pr, limit)
+    clear = np.abs(top - limit) > 1e-9
+    assert np.array_equal(got[clear], (top <= limit)[clear])
+    assert 0 < got.sum() < len(pr)
+
+
+@settings(max_examples=50, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), degree=st.integers(1, 8), shift=st.floats(-3.0, 3.0))
+def test_interval_nonneg_agrees_with_the_exact_minimum(seed, degree, shift):
+    """The Bernstein shortcut decides exactly what the minimum from the roots decides (away from a
+    minimum within rounding of zero)."""
+    rng = np.random.default_rng(seed)
+    c = rng.normal(size=(100, degree + 1))
+    c[:, 0] += shift
+    lo = rng.uniform(-1, 1, 100)
+    hi = lo + rng.uniform(1e-3, 3, 100)
+    mins, _ = interval_min(c, lo, hi)
+    got = interval_nonneg(c, lo, hi)
+    clear = np.abs(mins) > 1e-9
+    assert np.array_equal(got[clear], (mins >= 0)[clear])
 
 
 def test_interval_min_and_roots_against_dense():

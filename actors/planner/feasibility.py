@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from actors.planner.polyroots import interval_max
+from actors.planner.polyroots import interval_max, interval_nonneg
 from actors.trajectory import Primitives
 
 GRAVITY_MPS2 = 9.81
@@ -107,15 +107,22 @@ def input_feasible(prims: Primitives, limits: InputLimits = InputLimits()) -> np
 
 def max_speed(prims: Primitives) -> np.ndarray:
     """Exact maximum speed over [0, T] from the roots of d/dt |v|^2 (degree 7): (M,)."""
-    cv = prims.derivative_coeffs(1)  # (M, 3, 5)
-    m = len(prims)
-    sq = np.zeros((m, 9))
-    for i in range(5):
-        for j in range(5):
-            sq[:, i + j] += (cv[:, :, i] * cv[:, :, j]).sum(axis=1)
-    vmax2, _ = interval_max(sq, np.zeros(m), prims.duration_s)
+    vmax2, _ = interval_max(_speed_squared(prims), np.zeros(len(prims)), prims.duration_s)
     return np.sqrt(np.maximum(vmax2, 0.0))
 
 
 def speed_feasible(prims: Primitives, max_speed_mps: float) -> np.ndarray:
-    return max_speed(prims) <= max_speed_mps
+    """Whether each primitive's speed stays within `max_speed_mps` over [0, T]: bool (M,)."""
+    sq = -_speed_squared(prims)
+    sq[:, 0] += max_speed_mps**2
+    return interval_nonneg(sq, np.zeros(len(prims)), prims.duration_s)
+
+
+def _speed_squared(prims: Primitives) -> np.ndarray:
+    """|v(t)|^2 as a polynomial of degree 8 per primitive: (M, 9)."""
+    cv = prims.derivative_coeffs(1)  # (M, 3, 5)
+    sq = np.zeros((len(prims), 9))
+    for i in range(5):
+        for j in range(5):
+            sq[:, i + j] += (cv[:, :, i] * cv[:, :, j]).sum(axis=1)
+    return sq

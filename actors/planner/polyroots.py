@@ -86,16 +86,50 @@ def unit_roots(coeffs: np.ndarray) -> np.ndarray:
     return np.where(ok, np.clip(x, 0.0, 1.0), np.nan)
 
 
-def interval_min(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Minimum of each polynomial on [lo, hi] and the time where it is taken: (N,), (N,)."""
-    q = reparametrise(coeffs, lo, hi)
+def _unit_min(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum of each polynomial (N, D) on [0, 1] and the tau where it is taken."""
     taus = unit_roots(polyder(q))
     cand = np.concatenate([np.zeros((len(q), 1)), np.ones((len(q), 1)), np.nan_to_num(taus, nan=0.0)], axis=1)
     vals = polyval(q, cand)
     i = np.argmin(vals, axis=1)
     rows = np.arange(len(q))
+    return vals[rows, i], cand[rows, i]
+
+
+def interval_min(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum of each polynomial on [lo, hi] and the time where it is taken: (N,), (N,)."""
+    v, tau = _unit_min(reparametrise(coeffs, lo, hi))
     lo = np.asarray(lo, float)
-    return vals[rows, i], lo + cand[rows, i] * (np.asarray(hi, float) - lo)
+    return v, lo + tau * (np.asarray(hi, float) - lo)
+
+
+def _bernstein_matrix(degree: int) -> np.ndarray:
+    """M[i, j] = C(i, j) / C(n, j): Bernstein coefficients on [0, 1] are M @ monomial coefficients."""
+    m = np.zeros((degree + 1, degree + 1))
+    for i in range(degree + 1):
+        for j in range(i + 1):
+            m[i, j] = comb(i, j) / comb(degree, j)
+    return m
+
+
+_BERNSTEIN = {d: _bernstein_matrix(d) for d in range(1, 12)}
+
+
+def interval_nonneg(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Whether each polynomial is >= 0 on all of [lo, hi]: bool (N,). The Bernstein coefficients on the
+    interval bound the polynomial from below (all >= 0: it is) and its ends are exact (one < 0: it is
+    not), which settles most rows without roots; the rest go by the exact minimum."""
+    q = reparametrise(coeffs, lo, hi)
+    if not len(q):
+        return np.zeros(0, bool)
+    b = q @ _BERNSTEIN[q.shape[1] - 1].T
+    yes = b.min(axis=1) >= 0
+    ends = np.stack([q[:, 0], q.sum(axis=1)], axis=1)  # q(0), q(1)
+    out = yes.copy()
+    open_ = np.nonzero(~yes & (ends.min(axis=1) >= 0))[0]
+    if len(open_):
+        out[open_] = _unit_min(q[open_])[0] >= 0
+    return out
 
 
 def interval_max(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

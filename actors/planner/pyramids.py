@@ -30,7 +30,7 @@ import numba
 import numpy as np
 
 from actors.messages import CameraIntrinsics
-from actors.planner.polyroots import interval_min, interval_roots, polyval
+from actors.planner.polyroots import interval_nonneg, interval_roots, polyval
 
 
 @dataclass(frozen=True)
@@ -307,9 +307,7 @@ class PyramidSet:
             dflat = dist.reshape(-1, dist.shape[-1])
             lo4 = np.repeat(ta, 4)
             hi4 = np.repeat(tb, 4)
-            mins, _ = interval_min(dflat, lo4, hi4)
-            mins = mins.reshape(-1, 4)
-            inside = (mins >= 0).all(axis=1)
+            inside = interval_nonneg(dflat, lo4, hi4).reshape(-1, 4).all(axis=1)
             out = ~inside
             if not out.any():
                 break

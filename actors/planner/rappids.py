@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from actors.messages import CameraIntrinsics, Trajectory
-from actors.planner.feasibility import InputLimits, input_feasible, max_speed
+from actors.planner.feasibility import InputLimits, input_feasible, speed_feasible
 from actors.planner.pyramids import PyramidSet, start_exit_time, surface_points, world_to_camera
 from actors.trajectory import END_BRAKE, END_REST, Primitives, min_jerk, trajectory_message
 
@@ -298,7 +298,7 @@ def passes_checks(
     if ok.any():
         idx = np.nonzero(ok)[0]
         sub = prims.take(idx)
-        fine = max_speed(sub) <= cfg.max_speed_mps
+        fine = speed_feasible(sub, cfg.max_speed_mps)
         idx = idx[fine]
         ok[:] = False
         if len(idx):
