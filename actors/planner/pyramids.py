@@ -87,6 +87,7 @@ class PyramidSet:
         self._near_tree = None
         self.pyramids: list[Pyramid] = []
         self._by_key: dict[tuple, int] = {}
+        self._min_tables = None  # built on the first growth
         self._normals: list[np.ndarray] = []  # of self.pyramids, for the batched ball tests
         self._bases: list[float] = []
         self.grow_attempts = 0
@@ -100,7 +101,9 @@ class PyramidSet:
         us, vs = np.asarray(us, np.int64), np.asarray(vs, np.int64)
         req = np.asarray(required_m, float)
         self.grow_attempts += len(us)
-        rect, base, ok = _grow_rects(self.depth, us, vs, req, self.initial_step_px)
+        if self._min_tables is None:
+            self._min_tables = _min_tables(self.depth)
+        rect, base, ok = _grow_rects(self.depth, *self._min_tables, us, vs, req, self.initial_step_px)
         out: list[Pyramid | None] = [None] * len(us)
         live = np.nonzero(ok)[0]
         if not len(live):
@@ -443,16 +446,58 @@ def world_to_camera(coeffs_w: np.ndarray, world_from_camera: np.ndarray) -> np.n
 # no batch of independent work for numpy to take, and in Python it was most of a frame's planning time.
 # numba (LLVM; wheels for x86-64 and aarch64, so it installs on the vehicle) compiles the plain loop.
 @numba.njit(cache=True, nogil=True)
-def _all_at_least(depth, u0, u1, v0, v1, required):
-    for v in range(v0, v1 + 1):
-        for u in range(u0, u1 + 1):
-            if depth[v, u] < required:
-                return False
-    return True
+def _log2(n):
+    a = 0
+    while (2 << a) <= n:
+        a += 1
+    return a
 
 
 @numba.njit(cache=True, nogil=True)
-def _grow_rects(depth, us, vs, required, initial_step):
+def _min_tables(depth):
+    """1-D sparse tables of the depth image: down the columns (by_v[a, v, u] is the least depth of rows
+    v .. v + 2^a - 1 in column u) and along the rows (by_u[b, v, u], columns u .. u + 2^b - 1), so the
+    least depth of a strip is two lookups per column (or row) of it."""
+    h, w = depth.shape
+    by_v = np.empty((_log2(h) + 1, h, w))
+    by_u = np.empty((_log2(w) + 1, h, w))
+    by_v[0] = depth
+    by_u[0] = depth
+    for a in range(1, by_v.shape[0]):
+        half = 1 << (a - 1)
+        for v in range(h - (1 << a) + 1):
+            for u in range(w):
+                by_v[a, v, u] = min(by_v[a - 1, v, u], by_v[a - 1, v + half, u])
+    for b in range(1, by_u.shape[0]):
+        half = 1 << (b - 1)
+        for v in range(h):
+            for u in range(w - (1 << b) + 1):
+                by_u[b, v, u] = min(by_u[b - 1, v, u], by_u[b - 1, v, u + half])
+    return by_v, by_u
+
+
+@numba.njit(cache=True, nogil=True)
+def _columns_min(by_v, u0, u1, v0, v1):
+    a = _log2(v1 - v0 + 1)
+    va = v1 - (1 << a) + 1
+    m = np.inf
+    for u in range(u0, u1 + 1):
+        m = min(m, by_v[a, v0, u], by_v[a, va, u])
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_min(by_u, u0, u1, v0, v1):
+    b = _log2(u1 - u0 + 1)
+    ub = u1 - (1 << b) + 1
+    m = np.inf
+    for v in range(v0, v1 + 1):
+        m = min(m, by_u[b, v, u0], by_u[b, v, ub])
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow_rects(depth, by_v, by_u, us, vs, required, initial_step):
     """Per seed: the grown rectangle (u0, u1, v0, v1), the least depth in it, whether the seed was deep
     enough to grow at all."""
     h, w = depth.shape
@@ -475,16 +520,16 @@ def _grow_rects(depth, us, vs, required, initial_step):
                     continue
                 if side == 0:
                     m = min(s, u0)
-                    free = m > 0 and _all_at_least(depth, u0 - m, u0 - 1, v0, v1, req)
+                    free = m > 0 and _columns_min(by_v, u0 - m, u0 - 1, v0, v1) >= req
                 elif side == 1:
                     m = min(s, w - 1 - u1)
-                    free = m > 0 and _all_at_least(depth, u1 + 1, u1 + m, v0, v1, req)
+                    free = m > 0 and _columns_min(by_v, u1 + 1, u1 + m, v0, v1) >= req
                 elif side == 2:
                     m = min(s, v0)
-                    free = m > 0 and _all_at_least(depth, u0, u1, v0 - m, v0 - 1, req)
+                    free = m > 0 and _rows_min(by_u, u0, u1, v0 - m, v0 - 1) >= req
                 else:
                     m = min(s, h - 1 - v1)
-                    free = m > 0 and _all_at_least(depth, u0, u1, v1 + 1, v1 + m, req)
+                    free = m > 0 and _rows_min(by_u, u0, u1, v1 + 1, v1 + m) >= req
                 if m == 0:
                     steps[side] = 0
                 elif free:
@@ -499,5 +544,5 @@ def _grow_rects(depth, us, vs, required, initial_step):
                 else:
                     steps[side] = s // 2
         rect[i, 0], rect[i, 1], rect[i, 2], rect[i, 3] = u0, u1, v0, v1
-        base[i] = depth[v0 : v1 + 1, u0 : u1 + 1].min()
+        base[i] = _rows_min(by_u, u0, u1, v0, v1)
     return rect, base, ok
