@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from scipy.spatial import cKDTree
 
 from actors.messages import CameraIntrinsics
 from actors.planner.polyroots import interval_nonneg, interval_roots, polyval
@@ -219,8 +220,6 @@ class PyramidSet:
         pixel is an obstacle at the camera, which lies inside the start ball that is taken as free),
         with the points remembered from earlier frames (what has left the view as the vehicle closed in)."""
         if self._near_tree is None:
-            from scipy.spatial import cKDTree
-
             d = self.depth
             pts = _backproject(d, self.k, (d > 0) & (d <= self.near_depth_m + self.radius_m + 0.2))
             if self.remembered is not None and len(self.remembered):
