@@ -252,21 +252,15 @@ class PyramidSet:
         return ok
 
     # -- trajectories -------------------------------------------------------------------
-    def _near_field_first(
-        self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, failed: np.ndarray
-    ) -> np.ndarray:
-        """Check each trajectory up to the first time its depth reaches near_depth_m, marking those that
-        fail in `failed`; returns the times from which the pyramids take over."""
+    def _near_field_end(self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray) -> np.ndarray:
+        """The first time each trajectory's depth reaches near_depth_m in [t_from, t_to] (t_to if never;
+        t_from if it starts beyond): where the pyramids take over from the near-field check."""
         zc = coeffs_c[:, 2, :]
         zn = zc.copy()
         zn[:, 0] -= self.near_depth_m
         cross = interval_roots(zn, t_from, t_to)
         t_far = np.minimum(np.nanmin(np.where(np.isnan(cross), np.inf, cross), axis=1), t_to)
-        t_far = np.where(polyval(zc, t_from[:, None])[:, 0] >= self.near_depth_m, t_from, t_far)
-        has_near = t_far > t_from + 1e-9
-        if has_near.any():
-            failed[has_near] = ~self.near_free(coeffs_c[has_near], t_from[has_near], t_far[has_near])
-        return np.maximum(t_from, t_far)
+        return np.where(polyval(zc, t_from[:, None])[:, 0] >= self.near_depth_m, t_from, t_far)
 
     def trajectories_free(
         self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, max_pieces: int = 24
@@ -280,8 +274,21 @@ class PyramidSet:
         failed = np.zeros(n, bool)
         if n == 0:
             return ~failed
+        t_near = t_from
+        t_from = np.maximum(t_near, self._near_field_end(coeffs_c, t_near, t_to))
+        self._pyramids_hold(coeffs_c, t_from, t_to, failed, max_pieces)
+        # the near field last: its dense samples cost more than the pyramids, which fail more often
+        near = ~failed & (t_from > t_near + 1e-9)
+        if near.any():
+            failed[near] = ~self.near_free(coeffs_c[near], t_near[near], t_from[near])
+        return ~failed
+
+    def _pyramids_hold(
+        self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, failed: np.ndarray, max_pieces: int
+    ) -> None:
+        """Mark in `failed` the trajectories that leave the pyramids in [t_from, t_to]."""
         r = self.radius_m
-        t_from = self._near_field_first(coeffs_c, t_from, t_to, failed)
+        n = len(coeffs_c)
         k, ta, tb = _depth_monotone_pieces(coeffs_c[:, 2, :], t_from, t_to, failed)
         parent = np.full(len(k), -1)
         pieces = np.bincount(k, minlength=n)
@@ -331,7 +338,6 @@ class PyramidSet:
             failed[ko[bad]] = True
             good = ~bad
             k, ta, tb, parent = ko[good], new_ta[good], new_tb[good], po[good]
-        return ~failed
 
 
 def _clear_of(tree, pos: np.ndarray, need: np.ndarray, stride: int = 8) -> np.ndarray:
