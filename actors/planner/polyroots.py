@@ -37,7 +37,7 @@ def reparametrise(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndar
     h = (np.asarray(hi, float) - lo[:, 0]).reshape(n, 1)
     k = np.arange(d1)
     # term k contributes c_k C(k, j) lo^(k-j) h^j to power j
-    lo_pow = lo[:, :, None] ** np.clip(k[:, None] - k[None, :], 0, None)[None]  # (N, k, j)
+    lo_pow = (lo ** k[None, :])[:, np.clip(k[:, None] - k[None, :], 0, None)]  # (N, k, j): lo^(k-j)
     mask = (k[:, None] >= k[None, :]).astype(float)
     w = _SHIFT[deg][None] * lo_pow * mask[None]
     out = np.einsum("nk,nkj->nj", coeffs, w)
