@@ -24,13 +24,14 @@ Depth images are taken as rectified pinhole images (a RealSense depth stream is)
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+import numba
 import numpy as np
+from scipy.spatial import cKDTree
 
 from actors.messages import CameraIntrinsics
-from actors.planner.polyroots import interval_min, interval_roots, polyval
+from actors.planner.polyroots import interval_nonneg, interval_roots, polyval
 
 
 @dataclass(frozen=True)
@@ -43,18 +44,6 @@ class Pyramid:
     v1: int
     depth_m: float
     normals: np.ndarray
-
-    normals_t: tuple = field(default=(), compare=False, repr=False)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "normals_t", tuple(tuple(float(c) for c in n) for n in self.normals))
-
-    def holds(self, point_c, radius_m: float) -> bool:
-        """`contains` for one point, in plain floats (it runs once per lookup)."""
-        x, y, z = float(point_c[0]), float(point_c[1]), float(point_c[2])
-        if z > self.depth_m - radius_m:
-            return False
-        return all(n[0] * x + n[1] * y + n[2] * z >= radius_m for n in self.normals_t)
 
     def contains(self, points_c: np.ndarray, radius_m: float) -> np.ndarray:
         """Whether balls of `radius_m` around points (N, 3) in the camera frame lie inside."""
@@ -99,136 +88,131 @@ class PyramidSet:
         self._near_tree = None
         self.pyramids: list[Pyramid] = []
         self._by_key: dict[tuple, int] = {}
-        self._table: list[list[np.ndarray]] | None = None
+        self._min_tables = None  # built on the first growth
+        self._normals: list[np.ndarray] = []  # of self.pyramids, for the batched ball tests
+        self._bases: list[float] = []
         self.grow_attempts = 0
         self.lookups = 0
+        self.pyramid_tests = 0  # trajectory pieces tested against a pyramid (RAPPIDS' collision checks)
 
     # -- growing ------------------------------------------------------------------------
-    def _range_min_table(self) -> list[list[np.ndarray]]:
-        """A 2-D sparse table: table[a][b][v, u] is the minimum depth over the 2^a x 2^b block at (v, u),
-        so the minimum over any rectangle is the least of four lookups, whatever depth is required."""
-        if self._table is None:
-            rows = [self.depth]
-            while 2 ** len(rows) <= self.depth.shape[0]:
-                prev, half = rows[-1], 2 ** (len(rows) - 1)
-                rows.append(np.minimum(prev[:-half], prev[half:]))
-            table = []
-            for base in rows:
-                cols = [base]
-                while 2 ** len(cols) <= base.shape[1]:
-                    prev, half = cols[-1], 2 ** (len(cols) - 1)
-                    cols.append(np.minimum(prev[:, :-half], prev[:, half:]))
-                table.append(cols)
-            self._table = table
-        return self._table
-
-    def rect_min(self, u0: int, u1: int, v0: int, v1: int) -> float:
-        """Minimum depth over pixels [u0, u1] x [v0, v1] (inclusive)."""
-        t = self._range_min_table()
-        a = (v1 - v0 + 1).bit_length() - 1
-        b = (u1 - u0 + 1).bit_length() - 1
-        m = t[a][b]
-        va, ub = v1 - (1 << a) + 1, u1 - (1 << b) + 1
-        return float(min(m[v0, u0], m[va, u0], m[v0, ub], m[va, ub]))
-
-    def grow(self, u: int, v: int, required_m: float) -> Pyramid | None:
-        """The largest rectangle around pixel (u, v), grown side by side, whose pixels are all at least
-        `required_m` deep; None if the seed itself is nearer."""
-        self.grow_attempts += 1
-        w, h = self.k.width, self.k.height
-        if self.depth[v, u] < required_m:
-            return None
-        rect_min = self.rect_min
-        rect = [u, u, v, v]  # u0, u1, v0, v1
-        steps = [self.initial_step_px] * 4
-        while any(steps):
-            for side in range(4):
-                s = steps[side]
-                if s == 0:
-                    continue
-                u0, u1, v0, v1 = rect
-                if side == 0:
-                    n = min(s, u0)
-                    strip = (u0 - n, u0 - 1, v0, v1)
-                elif side == 1:
-                    n = min(s, w - 1 - u1)
-                    strip = (u1 + 1, u1 + n, v0, v1)
-                elif side == 2:
-                    n = min(s, v0)
-                    strip = (u0, u1, v0 - n, v0 - 1)
-                else:
-                    n = min(s, h - 1 - v1)
-                    strip = (u0, u1, v1 + 1, v1 + n)
-                if n == 0:
-                    steps[side] = 0
-                    continue
-                if rect_min(*strip) >= required_m:
-                    if side == 0:
-                        rect[0] -= n
-                    elif side == 1:
-                        rect[1] += n
-                    elif side == 2:
-                        rect[2] -= n
-                    else:
-                        rect[3] += n
-                else:
-                    steps[side] = s // 2
-        u0, u1, v0, v1 = rect
-        base = rect_min(u0, u1, v0, v1)
+    def grow_many(self, us, vs, required_m) -> list[Pyramid | None]:
+        """For each seed pixel (u, v), the largest rectangle around it, grown side by side, whose pixels
+        are all at least `required_m` deep; None where the seed itself is nearer."""
+        us, vs = np.asarray(us, np.int64), np.asarray(vs, np.int64)
+        req = np.asarray(required_m, float)
+        self.grow_attempts += len(us)
+        if self._min_tables is None:
+            self._min_tables = _min_tables(self.depth)
+        rect, base, ok = _grow_rects(self.depth, *self._min_tables, us, vs, req, self.initial_step_px)
+        out: list[Pyramid | None] = [None] * len(us)
+        live = np.nonzero(ok)[0]
+        if not len(live):
+            return out
+        u0, u1, v0, v1 = rect[live].T
         k = self.k
         a_l, a_r = (u0 - 0.5 - k.cx) / k.fx, (u1 + 0.5 - k.cx) / k.fx
         b_t, b_b = (v0 - 0.5 - k.cy) / k.fy, (v1 + 0.5 - k.cy) / k.fy
-        normals = np.array([[1.0, 0.0, -a_l], [-1.0, 0.0, a_r], [0.0, 1.0, -b_t], [0.0, -1.0, b_b]])
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-        return Pyramid(u0, u1, v0, v1, base, normals)
+        one, zero = np.ones(len(u0)), np.zeros(len(u0))
+        normals = np.stack(
+            [
+                np.stack([one, zero, -a_l], 1),
+                np.stack([-one, zero, a_r], 1),
+                np.stack([zero, one, -b_t], 1),
+                np.stack([zero, -one, b_b], 1),
+            ],
+            axis=1,
+        )  # (N, 4, 3)
+        normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+        for j, i in enumerate(live):
+            out[i] = Pyramid(int(u0[j]), int(u1[j]), int(v0[j]), int(v1[j]), float(base[i]), normals[j])
+        return out
+
+    def grow(self, u: int, v: int, required_m: float) -> Pyramid | None:
+        """`grow_many` for one seed."""
+        return self.grow_many([u], [v], [required_m])[0]
 
     # -- lookup -------------------------------------------------------------------------
-    def pixel_of(self, point_c: np.ndarray) -> tuple[int, int] | None:
-        x, y, z = (float(c) for c in point_c)
-        if not z > 1e-6:
-            return None
-        u = self.k.fx * x / z + self.k.cx
-        v = self.k.fy * y / z + self.k.cy
-        ui, vi = int(math.floor(u + 0.5)), int(math.floor(v + 0.5))
-        if not (0 <= ui < self.k.width and 0 <= vi < self.k.height):
-            return None
-        return ui, vi
+    def pixels_of(self, points_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest pixel (u, v) of each point (N, 3) and whether it is in front of the camera and in view."""
+        x, y, z = points_c[:, 0], points_c[:, 1], points_c[:, 2]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = np.floor(self.k.fx * x / zs + self.k.cx + 0.5)
+        v = np.floor(self.k.fy * y / zs + self.k.cy + 0.5)
+        ok = front & (u >= 0) & (u < self.k.width) & (v >= 0) & (v < self.k.height)
+        return np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64), ok
 
-    def _cached(self, key: tuple, u: int, v: int, required_m: float) -> int:
-        idx = self._by_key.get(key)
-        if idx is None:
-            pyr = self.grow(u, v, required_m)
-            if pyr is None:
-                idx = -1
-            else:
-                idx = len(self.pyramids)
-                self.pyramids.append(pyr)
-            self._by_key[key] = idx
-        return idx
+    def _cached_many(self, keys: list, us: np.ndarray, vs: np.ndarray, reqs: list) -> np.ndarray:
+        """Index of the pyramid cached under each key (-1: none could be grown), growing the missing."""
+        new = {}
+        for j, key in enumerate(keys):
+            if key not in self._by_key and key not in new:
+                new[key] = j
+        if new:
+            js = list(new.values())
+            grown = self.grow_many(us[js], vs[js], [reqs[j] for j in js])
+            for key, pyr in zip(new, grown):
+                if pyr is None:
+                    self._by_key[key] = -1
+                else:
+                    self._by_key[key] = len(self.pyramids)
+                    self.pyramids.append(pyr)
+                    self._normals.append(pyr.normals)
+                    self._bases.append(pyr.depth_m)
+        return np.array([self._by_key[key] for key in keys], dtype=np.int64)
+
+    def _holds(self, idx: np.ndarray, points_c: np.ndarray) -> np.ndarray:
+        """Whether pyramid idx[i] (>= 0) holds the vehicle ball at points_c[i]."""
+        r = self.radius_m
+        normals = np.asarray(self._normals)[idx]  # (N, 4, 3)
+        base = np.asarray(self._bases)[idx]
+        x, y, z = points_c[:, None, 0], points_c[:, None, 1], points_c[:, None, 2]
+        lateral = normals[:, :, 0] * x + normals[:, :, 1] * y + normals[:, :, 2] * z
+        return (z[:, 0] <= base - r) & (lateral >= r).all(axis=1)
+
+    def lookup_many(self, points_c: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
+        """Index of a pyramid holding the vehicle ball at each point (N, 3) (camera frame), or -1; never
+        the one in `exclude`. Each point's answer is the same whatever else is looked up with it."""
+        pts = np.atleast_2d(np.asarray(points_c, float))
+        n = len(pts)
+        exclude = np.full(n, -1) if exclude is None else np.asarray(exclude)
+        self.lookups += n
+        found = np.full(n, -1, np.int64)
+        u, v, ok = self.pixels_of(pts)
+        todo = np.nonzero(ok)[0]
+        z = pts[:, 2]
+        r = self.radius_m
+        w, h = self.k.width, self.k.height
+        # coarse to fine: a shared pyramid for the block and depth bin, then one for the pixel itself
+        for b, bin_m in self.levels:
+            if not len(todo):
+                return found
+            bu, bv, bz = u[todo] // b, v[todo] // b, np.floor_divide(z[todo], bin_m).astype(np.int64)
+            cu = np.minimum(bu * b + b // 2, w - 1)
+            cv = np.minimum(bv * b + b // 2, h - 1)
+            keys = [(b, x0, x1, x2) for x0, x1, x2 in zip(bu.tolist(), bv.tolist(), bz.tolist())]
+            reqs = [round((key[3] + 1) * bin_m + r, 6) for key in keys]
+            todo = self._settle(todo, self._cached_many(keys, cu, cv, reqs), pts, exclude, found)
+        if len(todo):
+            reqc = np.ceil((z[todo] + r) * 100.0 - 1e-9) / 100.0
+            cents = np.round(reqc * 100).astype(np.int64).tolist()
+            keys = [("pixel", a, c, d) for a, c, d in zip(u[todo].tolist(), v[todo].tolist(), cents)]
+            self._settle(todo, self._cached_many(keys, u[todo], v[todo], reqc.tolist()), pts, exclude, found)
+        return found
+
+    def _settle(self, todo, idx, pts, exclude, found) -> np.ndarray:
+        """Record the candidate pyramids that hold their points; return the points still without one."""
+        cand = (idx >= 0) & (idx != exclude[todo])
+        good = np.zeros(len(todo), bool)
+        if cand.any():
+            good[cand] = self._holds(idx[cand], pts[todo[cand]])
+        found[todo[good]] = idx[good]
+        return todo[~good]
 
     def lookup(self, point_c: np.ndarray, exclude: int = -1) -> int:
         """Index of a pyramid holding the vehicle ball at `point_c` (camera frame), or -1."""
-        self.lookups += 1
-        pix = self.pixel_of(point_c)
-        if pix is None:
-            return -1
-        u, v = pix
-        z = float(point_c[2])
-        r = self.radius_m
-        # coarse to fine: a shared pyramid for the block and depth bin, then one for the pixel itself
-        for b, bin_m in self.levels:
-            bu, bv, bz = u // b, v // b, int(z // bin_m)
-            cu = min(bu * b + b // 2, self.k.width - 1)
-            cv = min(bv * b + b // 2, self.k.height - 1)
-            req = round((bz + 1) * bin_m + r, 6)
-            idx = self._cached((b, bu, bv, bz), cu, cv, req)
-            if idx >= 0 and idx != exclude and self.pyramids[idx].holds(point_c, r):
-                return idx
-        req = math.ceil((z + r) * 100.0 - 1e-9) / 100.0
-        idx = self._cached(("pixel", u, v, int(round(req * 100))), u, v, req)
-        if idx >= 0 and idx != exclude and self.pyramids[idx].holds(point_c, r):
-            return idx
-        return -1
+        return int(self.lookup_many(np.asarray(point_c, float)[None], np.array([exclude]))[0])
 
     # -- the near field -----------------------------------------------------------------
     def _near_points(self):
@@ -236,8 +220,6 @@ class PyramidSet:
         pixel is an obstacle at the camera, which lies inside the start ball that is taken as free),
         with the points remembered from earlier frames (what has left the view as the vehicle closed in)."""
         if self._near_tree is None:
-            from scipy.spatial import cKDTree
-
             d = self.depth
             pts = _backproject(d, self.k, (d > 0) & (d <= self.near_depth_m + self.radius_m + 0.2))
             if self.remembered is not None and len(self.remembered):
@@ -266,27 +248,19 @@ class PyramidSet:
         ok = in_view.all(axis=1)
         tree = self._near_points()
         if tree is not None and ok.any():
-            dist, _ = tree.query(pos[ok].reshape(-1, 3))
-            dist = dist.reshape(-1, self.near_samples).min(axis=1)
-            ok[ok] = dist >= self.radius_m + 0.5 * gap[ok]
+            ok[ok] = _clear_of(tree, pos[ok], self.radius_m + 0.5 * gap[ok])
         return ok
 
     # -- trajectories -------------------------------------------------------------------
-    def _near_field_first(
-        self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, failed: np.ndarray
-    ) -> np.ndarray:
-        """Check each trajectory up to the first time its depth reaches near_depth_m, marking those that
-        fail in `failed`; returns the times from which the pyramids take over."""
+    def _near_field_end(self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray) -> np.ndarray:
+        """The first time each trajectory's depth reaches near_depth_m in [t_from, t_to] (t_to if never;
+        t_from if it starts beyond): where the pyramids take over from the near-field check."""
         zc = coeffs_c[:, 2, :]
         zn = zc.copy()
         zn[:, 0] -= self.near_depth_m
         cross = interval_roots(zn, t_from, t_to)
         t_far = np.minimum(np.nanmin(np.where(np.isnan(cross), np.inf, cross), axis=1), t_to)
-        t_far = np.where(polyval(zc, t_from[:, None])[:, 0] >= self.near_depth_m, t_from, t_far)
-        has_near = t_far > t_from + 1e-9
-        if has_near.any():
-            failed[has_near] = ~self.near_free(coeffs_c[has_near], t_from[has_near], t_far[has_near])
-        return np.maximum(t_from, t_far)
+        return np.where(polyval(zc, t_from[:, None])[:, 0] >= self.near_depth_m, t_from, t_far)
 
     def trajectories_free(
         self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, max_pieces: int = 24
@@ -300,8 +274,21 @@ class PyramidSet:
         failed = np.zeros(n, bool)
         if n == 0:
             return ~failed
+        t_near = t_from
+        t_from = np.maximum(t_near, self._near_field_end(coeffs_c, t_near, t_to))
+        self._pyramids_hold(coeffs_c, t_from, t_to, failed, max_pieces)
+        # the near field last: its dense samples cost more than the pyramids, which fail more often
+        near = ~failed & (t_from > t_near + 1e-9)
+        if near.any():
+            failed[near] = ~self.near_free(coeffs_c[near], t_near[near], t_from[near])
+        return ~failed
+
+    def _pyramids_hold(
+        self, coeffs_c: np.ndarray, t_from: np.ndarray, t_to: np.ndarray, failed: np.ndarray, max_pieces: int
+    ) -> None:
+        """Mark in `failed` the trajectories that leave the pyramids in [t_from, t_to]."""
         r = self.radius_m
-        t_from = self._near_field_first(coeffs_c, t_from, t_to, failed)
+        n = len(coeffs_c)
         k, ta, tb = _depth_monotone_pieces(coeffs_c[:, 2, :], t_from, t_to, failed)
         parent = np.full(len(k), -1)
         pieces = np.bincount(k, minlength=n)
@@ -315,22 +302,21 @@ class PyramidSet:
             pos = np.stack([polyval(c[:, i, :], ends) for i in range(3)], axis=1)  # (P, 3, 2)
             deep_is_b = pos[:, 2, 1] >= pos[:, 2, 0]
             deep = np.where(deep_is_b[:, None], pos[:, :, 1], pos[:, :, 0])
-            pyr = np.array([self.lookup(deep[i], int(parent[i])) for i in range(len(k))], dtype=int)
+            pyr = self.lookup_many(deep, parent)
             none = pyr < 0
             failed[k[none]] = True
             keep = ~none
             k, ta, tb, pyr, c, deep_is_b = k[keep], ta[keep], tb[keep], pyr[keep], c[keep], deep_is_b[keep]
             if not len(k):
                 break
-            normals = np.stack([self.pyramids[i].normals for i in pyr])  # (P, 4, 3)
+            self.pyramid_tests += len(k)
+            normals = np.asarray(self._normals)[pyr]  # (P, 4, 3)
             dist = np.einsum("pfa,pad->pfd", normals, c)  # (P, 4, D)
             dist[:, :, 0] -= r
             dflat = dist.reshape(-1, dist.shape[-1])
             lo4 = np.repeat(ta, 4)
             hi4 = np.repeat(tb, 4)
-            mins, _ = interval_min(dflat, lo4, hi4)
-            mins = mins.reshape(-1, 4)
-            inside = (mins >= 0).all(axis=1)
+            inside = interval_nonneg(dflat, lo4, hi4).reshape(-1, 4).all(axis=1)
             out = ~inside
             if not out.any():
                 break
@@ -352,7 +338,29 @@ class PyramidSet:
             failed[ko[bad]] = True
             good = ~bad
             k, ta, tb, parent = ko[good], new_ta[good], new_tb[good], po[good]
-        return ~failed
+
+
+def _clear_of(tree, pos: np.ndarray, need: np.ndarray, stride: int = 8) -> np.ndarray:
+    """Whether every sample pos[k, j] (K, S, 3) is at least need[k] from every point in the k-d tree.
+
+    Only whether a point lies within `need` matters, so queries are bounded (inf beyond the bound,
+    exact below it), and made first at every `stride`-th sample only: a sample is at least as far as
+    its anchor's distance minus the gap between the two, which settles most trajectories either way;
+    the rest are queried at every sample."""
+    k_n, s_n, _ = pos.shape
+    anchors = np.unique(np.append(np.arange(0, s_n, stride), s_n - 1))
+    nearest = np.abs(np.arange(s_n)[:, None] - anchors[None, :]).argmin(axis=1)  # (S,) into anchors
+    slack = np.linalg.norm(pos - pos[:, anchors[nearest]], axis=2)  # (K, S)
+    bound = float(need.max() + slack.max())
+    d_anchor, _ = tree.query(pos[:, anchors].reshape(-1, 3), distance_upper_bound=bound)
+    d_anchor = d_anchor.reshape(k_n, len(anchors))
+    hit = (d_anchor < need[:, None]).any(axis=1)
+    clear = ~hit & (d_anchor[:, nearest] - slack >= need[:, None]).all(axis=1)
+    rest = np.nonzero(~hit & ~clear)[0]
+    if len(rest):
+        d, _ = tree.query(pos[rest].reshape(-1, 3), distance_upper_bound=float(need[rest].max()))
+        clear[rest] = d.reshape(len(rest), s_n).min(axis=1) >= need[rest]
+    return clear
 
 
 def _depth_monotone_pieces(
@@ -436,3 +444,110 @@ def world_to_camera(coeffs_w: np.ndarray, world_from_camera: np.ndarray) -> np.n
     c = np.einsum("ji,kjd->kid", r, coeffs_w)  # R^T applied to each coefficient vector
     c[:, :, 0] -= r.T @ t
     return c
+
+
+# Growing is a sequence of small dependent rectangle tests per seed (each side's step halves on a
+# blocked strip, and the sides take turns, so one side's growth changes the next side's strip): there is
+# no batch of independent work for numpy to take, and in Python it was most of a frame's planning time.
+# numba (LLVM; wheels for x86-64 and aarch64, so it installs on the vehicle) compiles the plain loop.
+@numba.njit(cache=True, nogil=True)
+def _log2(n):
+    a = 0
+    while (2 << a) <= n:
+        a += 1
+    return a
+
+
+@numba.njit(cache=True, nogil=True)
+def _min_tables(depth):
+    """1-D sparse tables of the depth image: down the columns (by_v[a, v, u] is the least depth of rows
+    v .. v + 2^a - 1 in column u) and along the rows (by_u[b, v, u], columns u .. u + 2^b - 1), so the
+    least depth of a strip is two lookups per column (or row) of it."""
+    h, w = depth.shape
+    by_v = np.empty((_log2(h) + 1, h, w))
+    by_u = np.empty((_log2(w) + 1, h, w))
+    by_v[0] = depth
+    by_u[0] = depth
+    for a in range(1, by_v.shape[0]):
+        half = 1 << (a - 1)
+        for v in range(h - (1 << a) + 1):
+            for u in range(w):
+                by_v[a, v, u] = min(by_v[a - 1, v, u], by_v[a - 1, v + half, u])
+    for b in range(1, by_u.shape[0]):
+        half = 1 << (b - 1)
+        for v in range(h):
+            for u in range(w - (1 << b) + 1):
+                by_u[b, v, u] = min(by_u[b - 1, v, u], by_u[b - 1, v, u + half])
+    return by_v, by_u
+
+
+@numba.njit(cache=True, nogil=True)
+def _columns_min(by_v, u0, u1, v0, v1):
+    a = _log2(v1 - v0 + 1)
+    va = v1 - (1 << a) + 1
+    m = np.inf
+    for u in range(u0, u1 + 1):
+        m = min(m, by_v[a, v0, u], by_v[a, va, u])
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_min(by_u, u0, u1, v0, v1):
+    b = _log2(u1 - u0 + 1)
+    ub = u1 - (1 << b) + 1
+    m = np.inf
+    for v in range(v0, v1 + 1):
+        m = min(m, by_u[b, v, u0], by_u[b, v, ub])
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow_rects(depth, by_v, by_u, us, vs, required, initial_step):
+    """Per seed: the grown rectangle (u0, u1, v0, v1), the least depth in it, whether the seed was deep
+    enough to grow at all."""
+    h, w = depth.shape
+    n = len(us)
+    rect = np.zeros((n, 4), np.int64)
+    base = np.zeros(n)
+    ok = np.zeros(n, np.bool_)
+    steps = np.zeros(4, np.int64)
+    for i in range(n):
+        u, v, req = us[i], vs[i], required[i]
+        if depth[v, u] < req:
+            continue
+        ok[i] = True
+        u0, u1, v0, v1 = u, u, v, v
+        steps[:] = initial_step
+        while steps.any():
+            for side in range(4):
+                s = steps[side]
+                if s == 0:
+                    continue
+                if side == 0:
+                    m = min(s, u0)
+                    free = m > 0 and _columns_min(by_v, u0 - m, u0 - 1, v0, v1) >= req
+                elif side == 1:
+                    m = min(s, w - 1 - u1)
+                    free = m > 0 and _columns_min(by_v, u1 + 1, u1 + m, v0, v1) >= req
+                elif side == 2:
+                    m = min(s, v0)
+                    free = m > 0 and _rows_min(by_u, u0, u1, v0 - m, v0 - 1) >= req
+                else:
+                    m = min(s, h - 1 - v1)
+                    free = m > 0 and _rows_min(by_u, u0, u1, v1 + 1, v1 + m) >= req
+                if m == 0:
+                    steps[side] = 0
+                elif free:
+                    if side == 0:
+                        u0 -= m
+                    elif side == 1:
+                        u1 += m
+                    elif side == 2:
+                        v0 -= m
+                    else:
+                        v1 += m
+                else:
+                    steps[side] = s // 2
+        rect[i, 0], rect[i, 1], rect[i, 2], rect[i, 3] = u0, u1, v0, v1
+        base[i] = _rows_min(by_u, u0, u1, v0, v1)
+    return rect, base, ok
