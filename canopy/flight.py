@@ -52,6 +52,8 @@ class FlightOptions:
     vehicle_radius_m: float = 0.25
     time_factor: float = 1.5  # the flight may take this many times its nominal duration
     max_speed_mps: float = 2.0
+    ceiling_m: float = 30.0  # no mission waypoint above this height over the ground
+    bounds_margin_m: float = 20.0  # nor farther than this outside the orchard's footprint
 
 
 @dataclass
@@ -65,11 +67,46 @@ def make_scene(opts: FlightOptions) -> Scene:
     orchard = build_orchard(opts.layout, opts.seed)
     if opts.mission:
         mission = Mission.load(opts.mission)
+        check_waypoints(mission.waypoints_m, orchard, opts)
     else:
         path = row_line(orchard, opts.height_m, gap=0, step_m=0.5, margin_m=1.0)
         mission = mission_from_path(path, make_rig(opts.rig), orchard, {"seed": opts.seed})
     obstacles = place_obstacles(mission.waypoints_m, opts.obstacles, derive_rng(opts.seed, "obstacles"))
     return Scene(with_obstacles(orchard, obstacles), mission, obstacles)
+
+
+def check_waypoints(waypoints_m: np.ndarray, orchard: Orchard, opts: FlightOptions) -> None:
+    """Refuse a waypoint under the ground, above the ceiling, far outside the orchard or in a trunk.
+
+    A mission file is foreign input: flying such a waypoint would end in the ground or a tree, or far
+    from anything the flight is meant to survey.
+    """
+    from sim.orchard import PART_GROUND, PART_TRUNK
+
+    ground = orchard.face_part == PART_GROUND
+    ground_z = float(orchard.vertices[orchard.faces[ground]][..., 2].max()) if ground.any() else 0.0
+    lo, hi = orchard.bounds()
+    trunks = []  # a vertical cylinder per tree: centre xy, radius, bottom and top
+    trunk_faces = orchard.face_part == PART_TRUNK
+    for tid in np.unique(orchard.face_tree[trunk_faces]):
+        pts = orchard.vertices[np.unique(orchard.faces[trunk_faces & (orchard.face_tree == tid)])]
+        centre = pts[:, :2].mean(axis=0)
+        radius = float(np.linalg.norm(pts[:, :2] - centre, axis=1).max())
+        trunks.append((centre, radius, float(pts[:, 2].min()), float(pts[:, 2].max())))
+    r = opts.vehicle_radius_m
+    for i, (x, y, z) in enumerate(np.asarray(waypoints_m, float).reshape(-1, 3)):
+        where = f"mission waypoint {i} ({x:.2f}, {y:.2f}, {z:.2f})"
+        if not z >= ground_z + r:
+            raise ValueError(f"{where}: below the ground plus the vehicle radius ({ground_z + r:.2f} m)")
+        if z > ground_z + opts.ceiling_m:
+            raise ValueError(f"{where}: above the {opts.ceiling_m:g} m ceiling")
+        m = opts.bounds_margin_m
+        if not (lo[0] - m <= x <= hi[0] + m and lo[1] - m <= y <= hi[1] + m):
+            raise ValueError(f"{where}: more than {m:g} m outside the orchard's bounds")
+        for centre, radius, bottom, top in trunks:
+            near = np.hypot(x - centre[0], y - centre[1]) < radius + r
+            if near and bottom - r <= z <= top + r:
+                raise ValueError(f"{where}: within the vehicle radius ({r:g} m) of a trunk")
 
 
 def nominal_duration_s(mission: Mission, max_speed_mps: float) -> float:
