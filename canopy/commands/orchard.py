@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from canopy.errors import UsageError
+from canopy.errors import UsageError, check_output_dir
+from canopy.options import MAX_TREES, check_tree_count, nonneg_float, nonneg_int, positive_float, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,21 +25,36 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="walnut, orange, almond or apple (with --helios also olive, pistachio); a comma-separated "
         "list mixes them tree by tree",
     )
-    p.add_argument("--rows", type=int, default=2, help="number of rows (default 2)")
-    p.add_argument("--trees-per-row", type=int, default=5, help="trees in each row (default 5)")
-    p.add_argument("--tree-spacing", type=float, default=6.0, metavar="M", help="along a row, m (default 6)")
-    p.add_argument("--row-spacing", type=float, default=8.0, metavar="M", help="between rows, m (default 8)")
-    p.add_argument("--jitter", type=float, default=0.2, metavar="M", help="trunk position jitter, m")
-    p.add_argument("--trunk-height", type=float, default=None, metavar="M", help="bare trunk, m (preset)")
-    p.add_argument("--fruit-radius", type=float, default=None, metavar="M", help="fruit radius, m (preset)")
-    p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
+    size = f"; at most {MAX_TREES} trees in all"
+    p.add_argument("--rows", type=positive_int, default=2, help="number of rows (default 2)" + size)
+    p.add_argument(
+        "--trees-per-row", type=positive_int, default=5, help="trees in each row (default 5)" + size
+    )
+    p.add_argument(
+        "--tree-spacing", type=positive_float, default=6.0, metavar="M", help="along a row, m (default 6)"
+    )
+    p.add_argument(
+        "--row-spacing", type=positive_float, default=8.0, metavar="M", help="between rows, m (default 8)"
+    )
+    p.add_argument("--jitter", type=nonneg_float, default=0.2, metavar="M", help="trunk position jitter, m")
+    p.add_argument(
+        "--trunk-height", type=nonneg_float, default=None, metavar="M", help="bare trunk, m (preset)"
+    )
+    p.add_argument(
+        "--fruit-radius", type=positive_float, default=None, metavar="M", help="fruit radius, m (preset)"
+    )
+    p.add_argument("--seed", type=nonneg_int, default=0, help="run seed (default 0)")
     p.add_argument(
         "--helios",
         action="store_true",
         help="grow the trees with pyhelios3d (the helios extra); cached under ~/.cache/canopy/helios",
     )
     p.add_argument(
-        "--helios-age", type=float, default=None, metavar="DAYS", help="plant age for Helios models (preset)"
+        "--helios-age",
+        type=positive_float,
+        default=None,
+        metavar="DAYS",
+        help="plant age for Helios models (preset)",
     )
     p.set_defaults(func=main)
 
@@ -64,18 +80,8 @@ def main(args: argparse.Namespace) -> int:
     from sim.orchard_gen import OrchardLayout, build_orchard
 
     names = _species_list(args.species, args.helios)
-    for name, value, low in (("--rows", args.rows, 1), ("--trees-per-row", args.trees_per_row, 1)):
-        if value < low:
-            raise UsageError(f"{name} must be >= {low}, got {value}")
-    for name, value in (("--tree-spacing", args.tree_spacing), ("--row-spacing", args.row_spacing)):
-        if not value > 0:
-            raise UsageError(f"{name} must be > 0 m, got {value}")
-    if not args.jitter >= 0:
-        raise UsageError(f"--jitter must be >= 0 m, got {args.jitter}")
-    if args.fruit_radius is not None and not args.fruit_radius > 0:
-        raise UsageError(f"--fruit-radius must be > 0 m, got {args.fruit_radius}")
-    if args.trunk_height is not None and args.trunk_height < 0:
-        raise UsageError(f"--trunk-height must be >= 0 m, got {args.trunk_height}")
+    check_tree_count(args.rows, args.trees_per_row)
+    check_output_dir(args.out, "--out")
     total = args.rows * args.trees_per_row
     trees = dict(trunk_height_m=args.trunk_height, fruit_radius_m=args.fruit_radius)
     with tqdm(total=total, desc="trees", unit="tree", disable=total < 2) as bar:

@@ -1,0 +1,66 @@
+"""Shared argparse `type=` helpers: a value outside its domain is refused by the parser, naming the option.
+
+argparse turns an ArgumentTypeError into `argument --x: MESSAGE` and exit 2, before any work starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from canopy.errors import UsageError
+
+MAX_TREES = 400  # an orchard grows several MB a tree in memory; past this the machine runs out
+
+
+def _number(text: str, kind: type) -> float | int:
+    try:
+        value = kind(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(
+            f"expected {'an integer' if kind is int else 'a number'}, got {text!r}"
+        ) from None
+    if kind is float and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    return _number(text, float)
+
+
+def positive_float(text: str) -> float:
+    value = _number(text, float)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def nonneg_float(text: str) -> float:
+    value = _number(text, float)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    value = _number(text, int)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return value
+
+
+def nonneg_int(text: str) -> int:
+    value = _number(text, int)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def check_tree_count(rows: int, trees_per_row: int) -> None:
+    """Refuse an orchard larger than MAX_TREES before growing any of it."""
+    if rows * trees_per_row > MAX_TREES:
+        raise UsageError(
+            f"--rows {rows} x --trees-per-row {trees_per_row} = {rows * trees_per_row} trees: "
+            f"at most {MAX_TREES} trees per orchard"
+        )
