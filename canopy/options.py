@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 from canopy.errors import UsageError
 
@@ -64,3 +65,15 @@ def check_tree_count(rows: int, trees_per_row: int) -> None:
             f"--rows {rows} x --trees-per-row {trees_per_row} = {rows * trees_per_row} trees: "
             f"at most {MAX_TREES} trees per orchard"
         )
+
+
+def check_output_file_or_new_folder(path: Path, option: str) -> None:
+    """Refuse an output file that cannot be written, where missing folders above it will be made."""
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{option} {path}: is a directory; expected a file name")
+    parent = path.parent
+    while str(parent) not in ("", ".") and not parent.exists():
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise UsageError(f"{option} {path}: {parent} is a file, not a folder")

@@ -143,3 +143,20 @@ def test_row_of_five_trees(seed):
     print(f"seed {seed}: count {result.count}, {s}")
     assert abs(s["error_pct"]) <= 5.0 and s["precision"] >= 0.8 and s["recall"] >= 0.8
     assert s["tree_accuracy"] >= 0.9
+
+
+def test_canopy_count_checks_out_and_truth_before_counting(small_flight, tmp_path, capsys):
+    flight_dir = save_flight_dir(tmp_path / "flight", small_flight.flight)
+    busy = tmp_path / "a_file"
+    busy.write_text("x")
+    assert main(["count", str(flight_dir), "--out", str(busy)]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "Traceback" not in err
+    out = tmp_path / "count"
+    for text in ("{not json", '{"fruit": [{"id": 1}], "frames": []}', '["a list"]'):
+        (tmp_path / "truth.json").write_text(text)
+        argv = ["count", str(flight_dir), "--out", str(out), "--truth", str(tmp_path / "truth.json")]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "--truth" in err and "Traceback" not in err, err
+        assert not (out / "colmap").exists()  # refused before the count ran

@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from actors.detector.factory import FLIGHT_UPSCALE, UPSCALE_RANGE
-from canopy.errors import JobFailed, UsageError
+from canopy.errors import JobFailed, UsageError, check_output_dir
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -74,6 +74,21 @@ def _flight(args: argparse.Namespace):
         raise UsageError(str(exc)) from None
 
 
+def _truth(args: argparse.Namespace, load_truth):
+    """The truth to score against (--truth, or the flight directory's), read before the count runs."""
+    from actors.reconstruction.flight_log import FlightFormatError
+
+    if args.truth is not None and not args.truth.is_file():
+        raise UsageError(f"--truth {args.truth}: no such file")
+    if args.truth is None and not args.flight.is_dir():
+        return None
+    try:
+        return load_truth(args.truth if args.truth else args.flight)
+    except (FlightFormatError, AttributeError, KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+        option = "--truth" if args.truth else "the flight's truth.json"
+        raise UsageError(f"{option}: not a truth file ({type(exc).__name__}: {exc})") from None
+
+
 def _detector(args: argparse.Namespace, flight, config):
     """The detector to run on the frames, or None to count the recorded detections."""
     from actors.detector.factory import flight_detector
@@ -122,18 +137,13 @@ def main(args: argparse.Namespace) -> int:
 
     if getattr(args, "verbose", 0) < 2:  # COLMAP's own log lines only with -vv
         pycolmap.logging.minloglevel = 2
+    check_output_dir(args.out, "--out")
     flight = _flight(args)
+    truth = _truth(args, load_truth)
     config = CountConfig(fruit_radius_m=args.fruit_radius_m)
     result = _count(flight, config, _detector(args, flight, config), args.out / "colmap")
 
     extra = {"flight": str(args.flight)}
-    truth = (
-        load_truth(args.truth if args.truth else args.flight)
-        if (args.truth or args.flight.is_dir())
-        else None
-    )
-    if args.truth and truth is None:
-        raise UsageError(f"truth file {args.truth} does not exist")
     if truth is not None:
         table, frame_ids = truth
         gt_ids = visible_truth(frame_ids, min_frames=3)

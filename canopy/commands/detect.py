@@ -8,6 +8,7 @@ from pathlib import Path
 
 from actors.detector.factory import DEFAULT_MODEL, default_model
 from canopy.errors import UsageError
+from canopy.options import check_output_file_or_new_folder
 
 
 def model_or_default(model: Path | None) -> Path:
@@ -50,6 +51,8 @@ def main(args: argparse.Namespace) -> int:
 
     from actors.detector.yolo import DetectorConfig, ModelError, YoloDetector
 
+    if args.json is not None:
+        check_output_file_or_new_folder(args.json, "--json")
     model = model_or_default(args.model)
     try:
         config = DetectorConfig(

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from canopy.errors import UsageError
+from canopy.options import check_output_file_or_new_folder
 
 POSES_KEYS = ("world_from_camera", "hfov_deg", "vfov_deg", "max_depth_m")
 
@@ -89,6 +90,7 @@ def main(args: argparse.Namespace) -> int:
     from sim.paths import mission_camera_poses
     from sim.visibility import ViewSet, VisibilityScene
 
+    check_output_file_or_new_folder(args.json, "--json")
     orchard = load_orchard(args.orchard)
     if args.mission is not None:
         try:
