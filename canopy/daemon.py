@@ -35,7 +35,7 @@ from actors.camera.opencv_camera import CaptureSource
 from actors.detector.actor import DetectorActor
 from actors.messages import CameraIntrinsics
 from actors.mission import Mission, MissionError
-from actors.realsense.actor import D455Actor
+from actors.realsense.actor import D455Actor, require_pyrealsense2
 from actors.reconstruction.flight_data import TreeRef
 from actors.recorder.schemas import ImageOptions
 from actors.telemetry.actor import Telemetry, connect_telemetry
@@ -105,6 +105,11 @@ def readiness(cfg: VehicleConfig, calibration_run: bool = False) -> list[str]:
         problems.append(
             f"{cfg.source}: detector.model_path: {cfg.resolve(cfg.detector.model_path)} does not exist"
         )
+    if cfg.cameras.d455.enabled:
+        try:
+            require_pyrealsense2()
+        except RuntimeError as exc:
+            problems.append(f"{cfg.source}: cameras.d455.enabled: {exc}")
     if cfg.telemetry.enabled:
         for kind in ("password", "command_token"):
             try:

@@ -404,6 +404,10 @@ def load_vehicle_config(path: str | os.PathLike) -> VehicleConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise VehicleConfigError(f"{path}: not valid TOML: {exc}") from None
+    if "vehicle_id" not in data:  # a default name would put two vehicles on one MQTT topic
+        raise VehicleConfigError(
+            f"{path}: vehicle_id: required (the vehicle's name on MQTT); expected 1 to 64 of A-Z a-z 0-9 _ -"
+        )
     return config_from_dict(data, str(path))
 
 
@@ -420,6 +424,12 @@ def read_secret(cfg: VehicleConfig, kind: str) -> str | None:
     if file is not None:
         p = cfg.resolve(file)
         try:
+            mode = p.stat().st_mode
+            if mode & 0o077:  # a secret others can read is no secret
+                raise VehicleConfigError(
+                    f"{cfg.source}: telemetry.{kind}_file: {p} is open to group or others "
+                    f"(mode {mode & 0o777:04o}); run chmod 600 {p}"
+                )
             value = p.read_text().strip()
         except OSError as exc:
             raise VehicleConfigError(

@@ -4,6 +4,7 @@ disarm); and a real `canopy daemon` process flying a mission against `canopy fc 
 our clock by TIMESYNC), paused and resumed over a real mosquitto, then landed by SIGINT."""
 
 import asyncio
+import importlib.util
 import json
 import os
 import signal
@@ -72,7 +73,7 @@ def write_mission(tmp_path, height_m=2.5, yaw_rad=0.0) -> Path:
 
 def write_config(tmp_path, body: str) -> Path:
     p = tmp_path / "vehicle.toml"
-    p.write_text(body)
+    p.write_text(body if "vehicle_id" in body else 'vehicle_id = "test-01"\n' + body)
     return p
 
 
@@ -410,3 +411,21 @@ land_timeout_s = 60.0
     assert len(msgs["/rgb"]) >= 5 and msgs["/rgb"][0].image.shape == (64, 96, 3)
     assert len(msgs.get("/detections", [])) >= 1
     assert any(s.armed for s in msgs["/fc_state"]) and not msgs["/fc_state"][-1].armed
+
+
+def test_a_d455_without_pyrealsense2_is_not_ready_to_fly(tmp_path):
+    if importlib.util.find_spec("pyrealsense2") is not None:
+        pytest.skip("pyrealsense2 is installed here")
+    from canopy.daemon import readiness
+
+    mission = write_mission(tmp_path)
+    text = RB5.read_text().replace("[mission]\n", f'[mission]\nfile = "{mission}"\n', 1)
+    cfg = write_config(tmp_path, text.replace('"../models/fruit.onnx"', f'"{MODEL}"'))
+    problems = readiness(load_vehicle_config(cfg))
+    assert any("cameras.d455.enabled" in p and "pyrealsense2" in p for p in problems), problems
+    r = canopy("daemon", "--config", str(cfg), "--dry-run")
+    assert r.returncode == 0 and "NOT READY TO FLY" in r.stdout and "pyrealsense2" in r.stdout
+    body = '[cameras.d455]\nenabled = false\n[imu]\nsource = "flight_controller"\n'
+    body += '[estimator]\nmode = "external"\n'
+    off = write_config(tmp_path, body)
+    assert not any("pyrealsense2" in p for p in readiness(load_vehicle_config(off)))

@@ -164,7 +164,7 @@ def test_bad_values_name_the_file_the_key_and_what_was_expected(data, message):
 
 def test_bad_toml_and_missing_file(tmp_path):
     p = tmp_path / "v.toml"
-    p.write_text("[planner\nmax_speed_mps = 2\n")
+    p.write_text('vehicle_id = "v1"\n[planner\nmax_speed_mps = 2\n')
     with pytest.raises(VehicleConfigError, match=f"{p}: not valid TOML"):
         load_vehicle_config(p)
     with pytest.raises(VehicleConfigError, match="no such vehicle file"):
@@ -173,8 +173,12 @@ def test_bad_toml_and_missing_file(tmp_path):
 
 def test_secrets_from_a_file_or_the_environment(tmp_path, monkeypatch):
     (tmp_path / "token").write_text("tok-123\n")
+    (tmp_path / "token").chmod(0o600)
     p = tmp_path / "v.toml"
-    p.write_text('[telemetry]\ncommand_token_file = "token"\nusername = "u"\npassword_env = "CANOPY_T_PW"\n')
+    p.write_text(
+        'vehicle_id = "v1"\n[telemetry]\ncommand_token_file = "token"\n'
+        'username = "u"\npassword_env = "CANOPY_T_PW"\n'
+    )
     cfg = load_vehicle_config(p)
     assert read_secret(cfg, "command_token") == "tok-123"  # relative to the vehicle file
     monkeypatch.delenv("CANOPY_T_PW", raising=False)
@@ -223,3 +227,24 @@ def test_sections_are_the_actors_configs_with_the_files_keys_and_units():
     # the vehicle's own defaults where they differ from the actor's: two inference threads
     assert config_from_dict({}).detector.intra_op_threads == 2
     assert config_from_dict({}).controller == ControllerConfig()
+
+
+def test_a_vehicle_file_must_name_its_vehicle(tmp_path):
+    p = tmp_path / "v.toml"
+    p.write_text("[planner]\nmax_speed_mps = 2.0\n")
+    with pytest.raises(VehicleConfigError, match="v.toml: vehicle_id: required"):
+        load_vehicle_config(p)
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o644, 0o660])
+def test_a_secret_file_open_to_others_is_refused(tmp_path, mode):
+    token = tmp_path / "token"
+    token.write_text("tok-123\n")
+    token.chmod(mode)
+    p = tmp_path / "v.toml"
+    p.write_text('vehicle_id = "v1"\n[telemetry]\ncommand_token_file = "token"\n')
+    cfg = load_vehicle_config(p)
+    with pytest.raises(VehicleConfigError, match=r"telemetry.command_token_file: .*token.* chmod 600"):
+        read_secret(cfg, "command_token")
+    token.chmod(0o600)
+    assert read_secret(cfg, "command_token") == "tok-123"
