@@ -16,6 +16,7 @@ import argparse
 from pathlib import Path
 
 from canopy.errors import UsageError
+from canopy.options import finite_float, nonneg_int, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,15 +28,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, required=True, metavar="FILE", help="the vehicle file to update")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", type=Path, metavar="DIR", help="a folder of still images of the board")
-    src.add_argument("--live", type=int, metavar="N", help="N views from the vehicle file's RGB camera")
+    src.add_argument(
+        "--live", type=nonneg_int, metavar="N", help="N views from the vehicle file's RGB camera"
+    )
     src.add_argument("--log", type=Path, metavar="FILE.mcap", help="a recorded log with /rgb and /imu")
     src.add_argument("--print-board", type=Path, metavar="FILE.png", help="write the board image and exit")
     p.add_argument("--board", default="8x6", metavar="COLSxROWS", help="squares across x down (default 8x6)")
-    p.add_argument("--square-m", type=float, default=0.04, help="square side (m) as printed")
-    p.add_argument("--marker-m", type=float, default=0.03, help="marker side (m) as printed")
+    p.add_argument("--square-m", type=finite_float, default=0.04, help="square side (m) as printed")
+    p.add_argument("--marker-m", type=finite_float, default=0.03, help="marker side (m) as printed")
     p.add_argument("--dictionary", default="DICT_5X5_100", help="aruco dictionary (default DICT_5X5_100)")
-    p.add_argument("--max-offset-s", type=float, default=0.1, help="camera-IMU time offsets searched (+-s)")
-    p.add_argument("--max-views", type=int, default=40, help="views used for the intrinsics (spread evenly)")
+    p.add_argument(
+        "--max-offset-s", type=finite_float, default=0.1, help="camera-IMU time offsets searched (+-s)"
+    )
+    p.add_argument(
+        "--max-views", type=positive_int, default=40, help="views used for the intrinsics (spread evenly)"
+    )
     p.add_argument("--dry-run", action="store_true", help="print the results, do not write the file")
     p.set_defaults(func=main)
 

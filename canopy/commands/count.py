@@ -14,6 +14,7 @@ from pathlib import Path
 
 from actors.detector.factory import FLIGHT_UPSCALE, UPSCALE_RANGE
 from canopy.errors import JobFailed, UsageError, check_output_dir
+from canopy.options import finite_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,16 +30,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, help="detector ONNX model (default models/fruit.onnx)")
     p.add_argument("--mission", type=Path, help="mission file (canopy.mission/1) for the tree positions")
     p.add_argument("--truth", type=Path, help="simulation truth (truth.json) to score against")
-    p.add_argument("--fruit-radius-m", type=float, default=0.04, help="typical fruit radius (default 0.04 m)")
+    p.add_argument(
+        "--fruit-radius-m", type=finite_float, default=0.04, help="typical fruit radius (default 0.04 m)"
+    )
     p.add_argument(
         "--conf",
-        type=float,
+        type=finite_float,
         help="detector confidence threshold (default: ByteTrack's low threshold, 0.1; weak boxes keep "
         "tracks alive)",
     )
     p.add_argument(
         "--upscale",
-        type=float,
+        type=finite_float,
         default=FLIGHT_UPSCALE,
         help=f"the detector sees each frame at this multiple of its size (default {FLIGHT_UPSCALE:g}: "
         "small fruit)",

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from canopy.errors import UsageError
+from canopy.options import check_tree_count, finite_float, nonneg_int, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,23 +20,27 @@ def register(sub: argparse._SubParsersAction) -> None:
         "yolo detect train data=DIR/data.yaml model=yolov8n.pt imgsz=640",
     )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    p.add_argument("--images", type=int, required=True, metavar="N", help="how many images in all")
-    p.add_argument("--seed", type=int, default=0, help="run seed (default 0): same seed, same dataset")
+    p.add_argument("--images", type=positive_int, required=True, metavar="N", help="how many images in all")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="run seed (default 0): same seed, same dataset")
     p.add_argument(
-        "--imgsz", type=int, default=640, help="image width in pixels; height is 3/4 (default 640)"
+        "--imgsz", type=positive_int, default=640, help="image width in pixels; height is 3/4 (default 640)"
     )
-    p.add_argument("--images-per-orchard", type=int, default=20, help="images from each orchard (default 20)")
-    p.add_argument("--val-fraction", type=float, default=0.2, help="share of orchards for val (default 0.2)")
+    p.add_argument(
+        "--images-per-orchard", type=positive_int, default=20, help="images from each orchard (default 20)"
+    )
+    p.add_argument(
+        "--val-fraction", type=finite_float, default=0.2, help="share of orchards for val (default 0.2)"
+    )
     p.add_argument(
         "--species",
         default="apple,orange,walnut,almond",
         help="comma-separated presets to draw orchards from",
     )
     p.add_argument(
-        "--preview", type=int, default=4, metavar="K", help="write K images with boxes to DIR/preview"
+        "--preview", type=nonneg_int, default=4, metavar="K", help="write K images with boxes to DIR/preview"
     )
-    p.add_argument("--rows", type=int, default=2, help="tree rows per orchard (default 2)")
-    p.add_argument("--trees-per-row", type=int, default=3, help="trees per row (default 3)")
+    p.add_argument("--rows", type=positive_int, default=2, help="tree rows per orchard (default 2)")
+    p.add_argument("--trees-per-row", type=positive_int, default=3, help="trees per row (default 3)")
     p.add_argument("--force", action="store_true", help="write into a folder that already holds a dataset")
     p.set_defaults(func=main)
 
@@ -45,6 +50,7 @@ def main(args: argparse.Namespace) -> int:
 
     from sim.dataset import DatasetConfig, build_dataset, draw_labels
 
+    check_tree_count(args.rows, args.trees_per_row)
     species = tuple(s.strip() for s in args.species.split(",") if s.strip())
     cfg = DatasetConfig(
         images=args.images,

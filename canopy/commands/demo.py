@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
+from canopy.options import finite_float, nonneg_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the count failed.",
     )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
-    p.add_argument("--seed", type=int, default=0, help="run seed (orchard, sensors, noise)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="run seed (orchard, sensors, noise)")
     p.add_argument("--quick", action="store_true", help="tiny version for CI: one short row, low resolution")
     p.add_argument(
         "--mqtt", metavar="HOST:PORT", help="also publish the flight's telemetry to this MQTT broker"
@@ -37,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, help="detector ONNX model (default models/fruit.onnx)")
     p.add_argument(
         "--conf",
-        type=float,
+        type=finite_float,
         help="detector confidence threshold (default: ByteTrack's low threshold, 0.1)",
     )
     p.add_argument(

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from canopy.errors import UsageError
+from canopy.options import finite_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--split", default="val", help="train, val or test (default val)")
     p.add_argument(
-        "--conf", type=float, default=0.25, help="confidence threshold for precision/recall (0.25)"
+        "--conf", type=finite_float, default=0.25, help="confidence threshold for precision/recall (0.25)"
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="write the figures as JSON")
     p.add_argument(

@@ -23,6 +23,7 @@ import sys
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
+from canopy.options import finite_float, nonneg_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -49,16 +50,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--orchard", type=Path, metavar="FILE.npz", help="an orchard to collide with (default none)"
     )
-    p.add_argument("--seed", type=int, default=0, help="run seed (sensor noise)")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="run seed (sensor noise)")
+    p.add_argument(
+        "--duration-s", type=finite_float, default=None, help="stop after this long (default: Ctrl-C)"
+    )
     p.add_argument(
         "--offboard-loss-timeout-s",
-        type=float,
+        type=finite_float,
         default=1.0,
         help="offboard failsafe timeout (s): COM_OF_LOSS_T at boot",
     )
-    p.add_argument("--odometry-hz", type=float, default=0.0, help="also stream ODOMETRY (331) at this rate")
-    p.add_argument("--radius-m", type=float, default=0.25, help="vehicle radius for the collision check")
+    p.add_argument(
+        "--odometry-hz", type=finite_float, default=0.0, help="also stream ODOMETRY (331) at this rate"
+    )
+    p.add_argument(
+        "--radius-m", type=finite_float, default=0.25, help="vehicle radius for the collision check"
+    )
     p.add_argument("--start", metavar="X,Y,Z", default="0,0,0", help="start position in the world (m)")
     p.add_argument(
         "--origin",

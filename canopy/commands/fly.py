@@ -7,7 +7,8 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from canopy.errors import JobFailed, UsageError
+from canopy.errors import JobFailed, UsageError, check_output_dir
+from canopy.options import check_tree_count, finite_float, nonneg_int, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,15 +21,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "controller. Writes DIR/summary.json and DIR/paths.png; exits 1 on a collision.",
     )
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--species", default="walnut", help="walnut, orange, almond or apple")
-    p.add_argument("--rows", type=int, default=2)
-    p.add_argument("--trees-per-row", type=int, default=3)
-    p.add_argument("--height", type=float, default=2.0, help="flight height in metres (without --mission)")
+    p.add_argument("--rows", type=positive_int, default=2)
+    p.add_argument("--trees-per-row", type=positive_int, default=3)
+    p.add_argument(
+        "--height", type=finite_float, default=2.0, help="flight height in metres (without --mission)"
+    )
     p.add_argument("--rig", default="front", help="camera rig the mission records (front, side_pair, ...)")
     p.add_argument("--mission", type=Path, help="fly this mission file (from `canopy study heights`)")
     p.add_argument(
-        "--obstacles", type=int, default=0, help="poles and low branches on the path, unknown to it"
+        "--obstacles", type=nonneg_int, default=0, help="poles and low branches on the path, unknown to it"
     )
     p.add_argument("--estimator", default="vio", choices=["vio", "truth"], help="state estimate source")
     p.add_argument("--rgb", action="store_true", help="render the RGB camera too (needed for counting)")
@@ -46,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def main(args: argparse.Namespace) -> int:
     from canopy.flight import FlightOptions, count_recorded_flight, run_flight, write_outputs
 
+    check_tree_count(args.rows, args.trees_per_row)
+    check_output_dir(args.out, "--out")
     if args.rows < 2 and args.mission is None:
         raise UsageError("--rows must be at least 2: the default mission flies down the gap between rows")
     if args.height <= 0:

@@ -10,6 +10,7 @@ import signal
 from pathlib import Path
 
 from canopy.errors import UsageError, check_output_file
+from canopy.options import finite_float, nonneg_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,8 +27,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     mode = run.add_mutually_exclusive_group()
     mode.add_argument("--sim", action="store_true", default=True, help="simulated clock (default)")
     mode.add_argument("--wall", action="store_true", help="real time on the wall clock")
-    run.add_argument("--seed", type=int, default=None, help="run seed (default: the file's seed, else 0)")
-    run.add_argument("--duration", type=float, default=10.0, metavar="SECONDS", help="clock seconds to run")
+    run.add_argument(
+        "--seed", type=nonneg_int, default=None, help="run seed (default: the file's seed, else 0)"
+    )
+    run.add_argument(
+        "--duration", type=finite_float, default=10.0, metavar="SECONDS", help="clock seconds to run"
+    )
     run.add_argument("--json", type=Path, metavar="PATH", help="write health and channel counters as JSON")
     run.set_defaults(func=main_run)
     check = gsub.add_parser("check", help="validate a graph file and print its actors and connections")

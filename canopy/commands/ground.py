@@ -26,6 +26,7 @@ from pathlib import Path
 
 from actors.telemetry.commands import ACTIONS
 from canopy.errors import JobFailed, UsageError, check_output_file
+from canopy.options import finite_float
 
 
 class _SecretArgument(argparse.Action):
@@ -80,8 +81,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vehicle", action="append", metavar="ID", help="show only these vehicles")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--once", action="store_true", help="print the table once a vehicle is seen, then exit")
-    mode.add_argument("--duration", type=float, metavar="S", help="a live table for S seconds, then exit")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="--once: give up after S seconds")
+    mode.add_argument(
+        "--duration", type=finite_float, metavar="S", help="a live table for S seconds, then exit"
+    )
+    p.add_argument(
+        "--timeout", type=finite_float, default=10.0, metavar="S", help="--once: give up after S seconds"
+    )
     p.add_argument("--json", type=Path, metavar="PATH", help="write the final view as JSON")
     p.set_defaults(func=main)
     gsub = p.add_subparsers(dest="ground_command", metavar="send")
@@ -94,7 +99,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     send.add_argument("action", choices=ACTIONS, help="the command")
     send.add_argument("--vehicle", dest="target", required=True, metavar="ID", help="the vehicle's id")
     send.add_argument(
-        "--timeout", dest="ack_timeout", type=float, default=10.0, metavar="S", help="wait S s for the answer"
+        "--timeout",
+        dest="ack_timeout",
+        type=finite_float,
+        default=10.0,
+        metavar="S",
+        help="wait S s for the answer",
     )
     send.add_argument("--json", dest="ack_json", type=Path, metavar="PATH", help="write the ack as JSON")
     _connection_options(send, suppress=True)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from canopy.errors import JobFailed, UsageError
+from canopy.options import check_tree_count, finite_float, nonneg_int, positive_int
 
 
 def _common(
@@ -21,32 +22,43 @@ def _common(
     p.add_argument(
         "--species", default="walnut", help="tree species preset (default walnut); a comma list mixes"
     )
-    p.add_argument("--seed", type=int, default=0, help="run seed; block b grows from a seed derived from it")
-    p.add_argument("--helios", action="store_true", help="grow the trees with pyhelios3d (the helios extra)")
-    p.add_argument("--helios-age", type=float, default=None, metavar="DAYS", help="Helios plant age (preset)")
     p.add_argument(
-        "--blocks", type=int, default=blocks_default, help=f"orchard blocks (default {blocks_default})"
+        "--seed", type=nonneg_int, default=0, help="run seed; block b grows from a seed derived from it"
     )
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes (default 1)")
+    p.add_argument("--helios", action="store_true", help="grow the trees with pyhelios3d (the helios extra)")
+    p.add_argument(
+        "--helios-age", type=finite_float, default=None, metavar="DAYS", help="Helios plant age (preset)"
+    )
+    p.add_argument(
+        "--blocks",
+        type=positive_int,
+        default=blocks_default,
+        help=f"orchard blocks (default {blocks_default})",
+    )
+    p.add_argument(
+        "--workers", type=nonneg_int, default=1, metavar="N", help="local worker processes (default 1)"
+    )
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="run the blocks on this Dask scheduler")
     p.add_argument(
         "--quick", action="store_true", help="reduced size for CI: 2 blocks, 2 trees a row, 1 m steps"
     )
-    p.add_argument("--rows", type=int, default=rows, help=f"rows per block (default {rows})")
-    p.add_argument("--trees-per-row", type=int, default=None, help=f"trees per row (default {tpr})")
-    p.add_argument("--row-spacing", type=float, default=row_sp, metavar="M", help=f"default {row_sp}")
-    p.add_argument("--tree-spacing", type=float, default=tree_sp, metavar="M", help=f"default {tree_sp}")
+    p.add_argument("--rows", type=positive_int, default=rows, help=f"rows per block (default {rows})")
+    p.add_argument("--trees-per-row", type=positive_int, default=None, help=f"trees per row (default {tpr})")
+    p.add_argument("--row-spacing", type=finite_float, default=row_sp, metavar="M", help=f"default {row_sp}")
     p.add_argument(
-        "--step", type=float, default=None, metavar="M", help="path sample spacing (default 0.5 m)"
+        "--tree-spacing", type=finite_float, default=tree_sp, metavar="M", help=f"default {tree_sp}"
     )
     p.add_argument(
-        "--max-depth", type=float, default=5.0, metavar="M", help="camera depth of view (default 5 m)"
+        "--step", type=finite_float, default=None, metavar="M", help="path sample spacing (default 0.5 m)"
     )
     p.add_argument(
-        "--hfov", type=float, default=90.0, metavar="DEG", help="horizontal field of view (default 90)"
+        "--max-depth", type=finite_float, default=5.0, metavar="M", help="camera depth of view (default 5 m)"
     )
     p.add_argument(
-        "--vfov", type=float, default=65.0, metavar="DEG", help="vertical field of view (default 65)"
+        "--hfov", type=finite_float, default=90.0, metavar="DEG", help="horizontal field of view (default 90)"
+    )
+    p.add_argument(
+        "--vfov", type=finite_float, default=65.0, metavar="DEG", help="vertical field of view (default 65)"
     )
     p.add_argument("--fruit-occludes", action="store_true", help="other fruit hide a fruit too")
     p.set_defaults(_tpr_default=tpr)
@@ -66,10 +78,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     _common(s, 1, 2, 5, 10.0, 5.0)
     s.add_argument(
-        "--through-height", type=float, default=None, metavar="M", help="(default: median fruit z)"
+        "--through-height", type=finite_float, default=None, metavar="M", help="(default: median fruit z)"
     )
     s.add_argument(
-        "--over-clearance", type=float, default=1.5, metavar="M", help="above the crowns (default 1.5)"
+        "--over-clearance", type=finite_float, default=1.5, metavar="M", help="above the crowns (default 1.5)"
     )
     s.set_defaults(func=main_strategies)
     h = studies.add_parser(
@@ -81,9 +93,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "details.json, heights.csv, heights.png and mission.json (the best rig at its best height).",
     )
     _common(h, 10, 2, 5, 7.6, 7.3)
-    h.add_argument("--height-min", type=float, default=1.0, metavar="M", help="lowest height (default 1)")
-    h.add_argument("--height-max", type=float, default=8.0, metavar="M", help="highest height (default 8)")
-    h.add_argument("--height-step", type=float, default=None, metavar="M", help="(default 0.5; --quick 1)")
+    h.add_argument(
+        "--height-min", type=finite_float, default=1.0, metavar="M", help="lowest height (default 1)"
+    )
+    h.add_argument(
+        "--height-max", type=finite_float, default=8.0, metavar="M", help="highest height (default 8)"
+    )
+    h.add_argument(
+        "--height-step", type=finite_float, default=None, metavar="M", help="(default 0.5; --quick 1)"
+    )
     h.set_defaults(func=main_heights)
     p.set_defaults(func=lambda a: p.print_help() or 2)
 
@@ -119,6 +137,7 @@ def _configs(args):
     tpr = args.trees_per_row if args.trees_per_row is not None else (2 if args.quick else args._tpr_default)
     if tpr < 1:
         raise UsageError(f"--trees-per-row must be >= 1, got {tpr}")
+    check_tree_count(args.rows, tpr)
     for name, v in (("--row-spacing", args.row_spacing), ("--tree-spacing", args.tree_spacing),
                     ("--max-depth", args.max_depth)):  # fmt: skip
         if not v > 0:

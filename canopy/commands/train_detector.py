@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
+from canopy.options import finite_float, nonneg_int, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,19 +30,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--init", type=Path, metavar="CHECKPOINT", help="start from these weights (e.g. models/fruit.pt)"
     )
-    p.add_argument("--epochs", type=int, default=None, help="epochs in all (default 100, or 30 with --init)")
-    p.add_argument("--imgsz", type=int, default=320, help="input size, a multiple of 32 (default 320)")
     p.add_argument(
-        "--crop", type=int, default=256, help="training crop side at the imgsz scale (default 256)"
+        "--epochs", type=positive_int, default=None, help="epochs in all (default 100, or 30 with --init)"
     )
-    p.add_argument("--batch", type=int, default=16)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument(
-        "--lr", type=float, default=None, help="peak AdamW learning rate (default 2e-3, 1e-3 with --init)"
+        "--imgsz", type=positive_int, default=320, help="input size, a multiple of 32 (default 320)"
+    )
+    p.add_argument(
+        "--crop", type=positive_int, default=256, help="training crop side at the imgsz scale (default 256)"
+    )
+    p.add_argument("--batch", type=positive_int, default=16)
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument(
+        "--lr",
+        type=finite_float,
+        default=None,
+        help="peak AdamW learning rate (default 2e-3, 1e-3 with --init)",
     )
     p.add_argument("--size", choices=["nano", "small"], default="nano", help="model size when not --init")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
-    p.add_argument("--workers", type=int, default=1, help="data loader processes (default 1)")
+    p.add_argument(
+        "--threads", type=positive_int, default=1, help="torch threads (default 1: the CPU is shared)"
+    )
+    p.add_argument("--workers", type=nonneg_int, default=1, help="data loader processes (default 1)")
     p.add_argument("--resume", action="store_true", help="continue OUT/last.pt (same data and model)")
     p.set_defaults(func=main)
 

@@ -1,0 +1,113 @@
+"""Every subcommand, every numeric option, with values outside its domain: exit 2 naming the option.
+
+The walk iterates canopy.cli's parser, so a new command or option is covered without editing this file.
+Refusal happens in the parser (canopy/options.py's type= helpers), so no work starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+from contextlib import contextmanager
+
+import pytest
+
+from canopy import options
+from canopy.cli import build_parser, main
+
+NOT_A_NUMBER = ["nan", "inf", "-inf", "1e999", "", "abc", "1,2"]
+BELOW = {
+    options.positive_int: ["0", "-1"],
+    options.positive_float: ["0", "-1", "-1e-9"],
+    options.nonneg_int: ["-1"],
+    options.nonneg_float: ["-1", "-1e-9"],
+}
+NUMERIC = {int, float, options.finite_float, *BELOW}
+
+
+def _commands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()):
+    """(argv prefix, parser) of every command and nested subcommand."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield prefix + (name,), sub
+                yield from _commands(sub, prefix + (name,))
+
+
+def _cases():
+    cases = []
+    for argv, parser in _commands(build_parser()):
+        for action in parser._actions:
+            if not action.option_strings or action.type not in NUMERIC:
+                continue
+            opt = max(action.option_strings, key=len)
+            bad = NOT_A_NUMBER + BELOW.get(action.type, []) + (["1.5"] if action.type is int else [])
+            cases += [pytest.param(argv, opt, v, id=f"{' '.join(argv)} {opt}={v}") for v in bad]
+    return cases
+
+
+CASES = _cases()
+
+
+@contextmanager
+def _deadline(seconds: int):
+    def fire(*_):
+        raise TimeoutError(f"no answer within {seconds} s: the command started work")
+
+    old = signal.signal(signal.SIGALRM, fire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def test_no_option_takes_a_bare_float():
+    """float() accepts nan and inf: every real-valued option goes through canopy.options instead."""
+    bare = [
+        f"{' '.join(argv)} {action.option_strings or action.dest}"
+        for argv, parser in _commands(build_parser())
+        for action in parser._actions
+        if action.type is float
+    ]
+    assert not bare, bare
+    assert len({c.values[0] for c in CASES}) >= 12  # commands (and subcommands) with numeric options
+
+
+@pytest.mark.parametrize("argv, opt, value", CASES)
+def test_a_value_outside_the_domain_is_refused_naming_the_option(argv, opt, value, capsys):
+    with _deadline(10):
+        code = main([*argv, f"{opt}={value}"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert opt in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize(
+    "argv, opt",
+    [
+        (["visibility", "--orchard", "none.npz", "--poses", "none.npz", "--json", "{dir}"], "--json"),
+        (["detect", "none.png", "--json", "{dir}"], "--json"),
+        (["graph", "run", "none.toml", "--json", "{dir}"], "--json"),
+        (["count", "none", "--out", "{file}"], "--out"),
+        (["orchard", "--out", "{file}"], "--out"),
+    ],
+)
+def test_a_directory_or_file_where_the_other_is_due(argv, opt, tmp_path, capsys):
+    (tmp_path / "a_file").write_text("x")
+    args = [a.format(dir=tmp_path, file=tmp_path / "a_file") for a in argv]
+    with _deadline(10):
+        code = main(args)
+    err = capsys.readouterr().err
+    assert code == 2 and opt in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("command", ["orchard", "fly", "dataset", "study heights", "study strategies"])
+def test_an_orchard_past_the_stated_size_is_refused_before_work(command, tmp_path, capsys):
+    argv = [*command.split(), "--out", str(tmp_path / "o"), "--rows", "2", "--trees-per-row", "10000000"]
+    argv += ["--images", "1"] if command == "dataset" else []
+    with _deadline(10):
+        code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2 and "--trees-per-row" in err and str(options.MAX_TREES) in err, err
