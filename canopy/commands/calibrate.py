@@ -16,7 +16,7 @@ import argparse
 from pathlib import Path
 
 from canopy.errors import UsageError
-from canopy.options import finite_float, nonneg_int, positive_int
+from canopy.options import nonneg_float, nonneg_int, positive_float, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,11 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--log", type=Path, metavar="FILE.mcap", help="a recorded log with /rgb and /imu")
     src.add_argument("--print-board", type=Path, metavar="FILE.png", help="write the board image and exit")
     p.add_argument("--board", default="8x6", metavar="COLSxROWS", help="squares across x down (default 8x6)")
-    p.add_argument("--square-m", type=finite_float, default=0.04, help="square side (m) as printed")
-    p.add_argument("--marker-m", type=finite_float, default=0.03, help="marker side (m) as printed")
+    p.add_argument("--square-m", type=positive_float, default=0.04, help="square side (m) as printed")
+    p.add_argument("--marker-m", type=positive_float, default=0.03, help="marker side (m) as printed")
     p.add_argument("--dictionary", default="DICT_5X5_100", help="aruco dictionary (default DICT_5X5_100)")
     p.add_argument(
-        "--max-offset-s", type=finite_float, default=0.1, help="camera-IMU time offsets searched (+-s)"
+        "--max-offset-s", type=nonneg_float, default=0.1, help="camera-IMU time offsets searched (+-s)"
     )
     p.add_argument(
         "--max-views", type=positive_int, default=40, help="views used for the intrinsics (spread evenly)"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from actors.detector.factory import FLIGHT_UPSCALE, UPSCALE_RANGE
 from canopy.errors import JobFailed, UsageError, check_output_dir
-from canopy.options import finite_float
+from canopy.options import finite_float, positive_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mission", type=Path, help="mission file (canopy.mission/1) for the tree positions")
     p.add_argument("--truth", type=Path, help="simulation truth (truth.json) to score against")
     p.add_argument(
-        "--fruit-radius-m", type=finite_float, default=0.04, help="typical fruit radius (default 0.04 m)"
+        "--fruit-radius-m", type=positive_float, default=0.04, help="typical fruit radius (default 0.04 m)"
     )
     p.add_argument(
         "--conf",

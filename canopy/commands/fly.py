@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError, check_output_dir
-from canopy.options import check_tree_count, finite_float, nonneg_int, positive_int
+from canopy.options import check_tree_count, nonneg_int, positive_float, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rows", type=positive_int, default=2)
     p.add_argument("--trees-per-row", type=positive_int, default=3)
     p.add_argument(
-        "--height", type=finite_float, default=2.0, help="flight height in metres (without --mission)"
+        "--height", type=positive_float, default=2.0, help="flight height in metres (without --mission)"
     )
     p.add_argument("--rig", default="front", help="camera rig the mission records (front, side_pair, ...)")
     p.add_argument("--mission", type=Path, help="fly this mission file (from `canopy study heights`)")

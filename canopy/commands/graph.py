@@ -10,7 +10,7 @@ import signal
 from pathlib import Path
 
 from canopy.errors import UsageError, check_output_file
-from canopy.options import finite_float, nonneg_int
+from canopy.options import nonneg_int, positive_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--seed", type=nonneg_int, default=None, help="run seed (default: the file's seed, else 0)"
     )
     run.add_argument(
-        "--duration", type=finite_float, default=10.0, metavar="SECONDS", help="clock seconds to run"
+        "--duration", type=positive_float, default=10.0, metavar="SECONDS", help="clock seconds to run"
     )
     run.add_argument("--json", type=Path, metavar="PATH", help="write health and channel counters as JSON")
     run.set_defaults(func=main_run)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from actors.telemetry.commands import ACTIONS
 from canopy.errors import JobFailed, UsageError, check_output_file
-from canopy.options import finite_float
+from canopy.options import positive_float
 
 
 class _SecretArgument(argparse.Action):
@@ -82,10 +82,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--once", action="store_true", help="print the table once a vehicle is seen, then exit")
     mode.add_argument(
-        "--duration", type=finite_float, metavar="S", help="a live table for S seconds, then exit"
+        "--duration", type=positive_float, metavar="S", help="a live table for S seconds, then exit"
     )
     p.add_argument(
-        "--timeout", type=finite_float, default=10.0, metavar="S", help="--once: give up after S seconds"
+        "--timeout", type=positive_float, default=10.0, metavar="S", help="--once: give up after S seconds"
     )
     p.add_argument("--json", type=Path, metavar="PATH", help="write the final view as JSON")
     p.set_defaults(func=main)
@@ -101,7 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     send.add_argument(
         "--timeout",
         dest="ack_timeout",
-        type=finite_float,
+        type=positive_float,
         default=10.0,
         metavar="S",
         help="wait S s for the answer",

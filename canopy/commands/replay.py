@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
-from canopy.options import finite_float
+from canopy.options import positive_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("log", type=Path, metavar="LOG", help="an MCAP flight log written by the recorder")
     p.add_argument(
-        "--speed", type=finite_float, help="replay in real time times SPEED (default: sim clock, max speed)"
+        "--speed", type=positive_float, help="replay in real time times SPEED (default: sim clock, max speed)"
     )
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics (default all)")
     p.add_argument(

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from canopy.errors import JobFailed, UsageError
-from canopy.options import check_tree_count, finite_float, nonneg_int, positive_int
+from canopy.options import check_tree_count, finite_float, nonneg_int, positive_float, positive_int
 
 
 def _common(
@@ -27,7 +27,7 @@ def _common(
     )
     p.add_argument("--helios", action="store_true", help="grow the trees with pyhelios3d (the helios extra)")
     p.add_argument(
-        "--helios-age", type=finite_float, default=None, metavar="DAYS", help="Helios plant age (preset)"
+        "--helios-age", type=positive_float, default=None, metavar="DAYS", help="Helios plant age (preset)"
     )
     p.add_argument(
         "--blocks",
@@ -44,15 +44,21 @@ def _common(
     )
     p.add_argument("--rows", type=positive_int, default=rows, help=f"rows per block (default {rows})")
     p.add_argument("--trees-per-row", type=positive_int, default=None, help=f"trees per row (default {tpr})")
-    p.add_argument("--row-spacing", type=finite_float, default=row_sp, metavar="M", help=f"default {row_sp}")
     p.add_argument(
-        "--tree-spacing", type=finite_float, default=tree_sp, metavar="M", help=f"default {tree_sp}"
+        "--row-spacing", type=positive_float, default=row_sp, metavar="M", help=f"default {row_sp}"
     )
     p.add_argument(
-        "--step", type=finite_float, default=None, metavar="M", help="path sample spacing (default 0.5 m)"
+        "--tree-spacing", type=positive_float, default=tree_sp, metavar="M", help=f"default {tree_sp}"
     )
     p.add_argument(
-        "--max-depth", type=finite_float, default=5.0, metavar="M", help="camera depth of view (default 5 m)"
+        "--step", type=positive_float, default=None, metavar="M", help="path sample spacing (default 0.5 m)"
+    )
+    p.add_argument(
+        "--max-depth",
+        type=positive_float,
+        default=5.0,
+        metavar="M",
+        help="camera depth of view (default 5 m)",
     )
     p.add_argument(
         "--hfov", type=finite_float, default=90.0, metavar="DEG", help="horizontal field of view (default 90)"
@@ -100,7 +106,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--height-max", type=finite_float, default=8.0, metavar="M", help="highest height (default 8)"
     )
     h.add_argument(
-        "--height-step", type=finite_float, default=None, metavar="M", help="(default 0.5; --quick 1)"
+        "--height-step", type=positive_float, default=None, metavar="M", help="(default 0.5; --quick 1)"
     )
     h.set_defaults(func=main_heights)
     p.set_defaults(func=lambda a: p.print_help() or 2)

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
-from canopy.options import finite_float, nonneg_int, positive_int
+from canopy.options import nonneg_int, positive_float, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument(
         "--lr",
-        type=finite_float,
+        type=positive_float,
         default=None,
         help="peak AdamW learning rate (default 2e-3, 1e-3 with --init)",
     )
