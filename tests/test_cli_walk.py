@@ -111,3 +111,56 @@ def test_an_orchard_past_the_stated_size_is_refused_before_work(command, tmp_pat
         code = main(argv)
     err = capsys.readouterr().err
     assert code == 2 and "--trees-per-row" in err and str(options.MAX_TREES) in err, err
+
+
+FILE_OUTPUTS = {"json", "ack_json", "plot", "print_board"}
+
+
+def _output_cases():
+    cases = []
+    for argv, parser in _commands(build_parser()):
+        for action in parser._actions:
+            if not action.option_strings:
+                continue
+            if action.dest == "out" and action.metavar == "DIR":
+                kind = "file"
+            elif action.dest in FILE_OUTPUTS:
+                kind = "dir"
+            else:
+                continue
+            cases.append(pytest.param(argv, parser, action, kind, id=f"{' '.join(argv)} {action.dest}"))
+    return cases
+
+
+def _filled(parser: argparse.ArgumentParser, tested: argparse.Action) -> list[str]:
+    """Placeholder values for everything else the command requires (none of them needs to exist)."""
+    argv: list[str] = []
+    for action in parser._actions:
+        if action is tested or isinstance(action, argparse._SubParsersAction | argparse._HelpAction):
+            continue
+        value = "1" if action.type in NUMERIC else "no_such_input"
+        if not action.option_strings:
+            argv.append(value)
+        elif action.required:
+            argv += [max(action.option_strings, key=len), value]
+    for group in parser._mutually_exclusive_groups:
+        if group.required and tested not in group._group_actions:
+            first = group._group_actions[0]
+            argv += [first.option_strings[0]] + ([] if first.nargs == 0 else ["no_such_input"])
+    return argv
+
+
+def test_the_output_walk_finds_the_output_options():
+    assert len(_output_cases()) >= 15
+
+
+@pytest.mark.parametrize("argv, parser, action, kind", _output_cases())
+def test_an_output_option_given_the_wrong_kind_of_path(argv, parser, action, kind, tmp_path, capsys):
+    """A file where a folder is due, or a folder where a file is due: exit 2 naming it, before work."""
+    (tmp_path / "a_file").write_text("x")
+    target = tmp_path / "a_file" if kind == "file" else tmp_path
+    opt = max(action.option_strings, key=len)
+    with _deadline(10):
+        code = main([*argv, *_filled(parser, action), opt, str(target)])
+    err = capsys.readouterr().err
+    assert code == 2 and opt in err and "Traceback" not in err, err

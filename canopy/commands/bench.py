@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from canopy.errors import UsageError
+from canopy.options import check_output_file_or_new_folder
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_output_file_or_new_folder(args.json, "--json")
     from rich.console import Console
     from rich.table import Table
 

@@ -16,7 +16,13 @@ import argparse
 from pathlib import Path
 
 from canopy.errors import UsageError
-from canopy.options import nonneg_float, nonneg_int, positive_float, positive_int
+from canopy.options import (
+    check_output_file_or_new_folder,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -65,6 +71,8 @@ def _spread(items: list, n: int) -> list:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.print_board is not None:
+        check_output_file_or_new_folder(args.print_board, "--print-board")
     import cv2
     import numpy as np
     from tqdm import tqdm

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from canopy.errors import UsageError
+from canopy.errors import UsageError, check_output_dir
 from canopy.options import check_tree_count, finite_float, nonneg_int, positive_int
 
 
@@ -46,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_output_dir(args.out, "--out")
     from tqdm import tqdm
 
     from sim.dataset import DatasetConfig, build_dataset, draw_labels

@@ -6,7 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from canopy.errors import JobFailed, UsageError
+from canopy.errors import JobFailed, UsageError, check_output_dir
 from canopy.options import finite_float, nonneg_int
 
 
@@ -50,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_output_dir(args.out, "--out")
     from canopy.demo import DemoConfig, run_demo
     from sim.species import SPECIES
 

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 from canopy.errors import UsageError
-from canopy.options import finite_float
+from canopy.options import check_output_file_or_new_folder, finite_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,6 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_output_file_or_new_folder(args.json, "--json")
+    if args.plot is not None:
+        check_output_file_or_new_folder(args.plot, "--plot")
     from actors.detector.yolo import ModelError
     from canopy.train.data import DataError, load_spec
     from canopy.train.evaluate import evaluate_onnx

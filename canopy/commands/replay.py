@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
-from canopy.options import positive_float
+from canopy.options import check_output_file_or_new_folder, positive_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -134,6 +134,8 @@ async def _run(graph, source, clock, total: int) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_output_file_or_new_folder(args.json, "--json")
     from rich.console import Console
     from rich.table import Table
 

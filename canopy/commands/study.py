@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from canopy.errors import JobFailed, UsageError
+from canopy.errors import JobFailed, UsageError, check_output_dir
 from canopy.options import check_tree_count, finite_float, nonneg_int, positive_float, positive_int
 
 
@@ -201,6 +201,7 @@ def _run(fn, cfg, args, label: str):
 
 
 def main_strategies(args: argparse.Namespace) -> int:
+    check_output_dir(args.out, "--out")
     from sim.studies import StrategiesConfig, strategies_block, write_strategies
 
     args._blocks_default = 1
@@ -222,6 +223,7 @@ def main_strategies(args: argparse.Namespace) -> int:
 
 
 def main_heights(args: argparse.Namespace) -> int:
+    check_output_dir(args.out, "--out")
     from sim.studies import HeightsConfig, heights_block, write_heights
 
     args._blocks_default = 10

@@ -10,7 +10,7 @@ import argparse
 import os
 from pathlib import Path
 
-from canopy.errors import JobFailed, UsageError
+from canopy.errors import JobFailed, UsageError, check_output_dir
 from canopy.options import nonneg_int, positive_float, positive_int
 
 
@@ -57,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_output_dir(args.out, "--out")
     try:
         import torch  # noqa: F401
     except ImportError as exc:
