@@ -15,7 +15,8 @@ import json
 from pathlib import Path
 
 from actors.detector.factory import FLIGHT_UPSCALE, UPSCALE_RANGE
-from canopy.errors import JobFailed, UsageError
+from canopy.errors import JobFailed, UsageError, check_output_dir
+from canopy.options import finite_float, positive_float
 from canopy.scoring import DEFAULT_DEPTH_OF_VIEW_M
 
 
@@ -34,21 +35,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--truth", type=Path, help="simulation truth (truth.json) to score against")
     p.add_argument(
         "--depth-of-view",
-        type=float,
+        type=positive_float,
         metavar="M",
         help="the cameras' depth of view for scoring (default: the mission's, else "
         f"{DEFAULT_DEPTH_OF_VIEW_M:g} m, the simulated cameras')",
     )
-    p.add_argument("--fruit-radius-m", type=float, default=0.04, help="typical fruit radius (default 0.04 m)")
+    p.add_argument(
+        "--fruit-radius-m", type=positive_float, default=0.04, help="typical fruit radius (default 0.04 m)"
+    )
     p.add_argument(
         "--conf",
-        type=float,
+        type=finite_float,
         help="detector confidence threshold (default: ByteTrack's low threshold, 0.1; weak boxes keep "
         "tracks alive)",
     )
     p.add_argument(
         "--upscale",
-        type=float,
+        type=finite_float,
         default=FLIGHT_UPSCALE,
         help=f"the detector sees each frame at this multiple of its size (default {FLIGHT_UPSCALE:g}: "
         "small fruit)",
@@ -92,12 +95,15 @@ def _truth(args: argparse.Namespace):
     from actors.reconstruction.flight_log import FlightFormatError, load_flight_truth
     from canopy.scoring import scorable
 
+    if args.truth is not None and not args.truth.is_file():
+        raise UsageError(f"--truth {args.truth}: no such file")
     if args.truth is None and not args.flight.is_dir():
         return None
     try:
         truth = load_flight_truth(args.truth if args.truth else args.flight)
-    except (FlightFormatError, KeyError, TypeError, ValueError) as exc:
-        raise UsageError(f"--truth: {exc}") from None
+    except (FlightFormatError, AttributeError, KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+        option = "--truth" if args.truth else "the flight's truth.json"
+        raise UsageError(f"{option}: not a truth file ({type(exc).__name__}: {exc})") from None
     if args.truth and truth is None:
         raise UsageError(f"--truth {args.truth} does not exist")
     why = None if truth is None else scorable(truth)
@@ -153,6 +159,7 @@ def main(args: argparse.Namespace) -> int:
 
     if getattr(args, "verbose", 0) < 2:  # COLMAP's own log lines only with -vv
         pycolmap.logging.minloglevel = 2
+    check_output_dir(args.out, "--out")
     flight, mission = _flight(args)
     truth = _truth(args)
     config = CountConfig(fruit_radius_m=args.fruit_radius_m)

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from canopy.errors import UsageError
+from canopy.options import check_output_file_or_new_folder, finite_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--split", default="val", help="train, val or test (default val)")
     p.add_argument(
-        "--conf", type=float, default=0.25, help="confidence threshold for precision/recall (0.25)"
+        "--conf", type=finite_float, default=0.25, help="confidence threshold for precision/recall (0.25)"
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="write the figures as JSON")
     p.add_argument(
@@ -44,6 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_output_file_or_new_folder(args.json, "--json")
+    if args.plot is not None:
+        check_output_file_or_new_folder(args.plot, "--plot")
     from actors.detector.yolo import ModelError
     from canopy.train.data import DataError, load_spec
     from canopy.train.evaluate import evaluate_onnx

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
+from canopy.options import check_output_file_or_new_folder, positive_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("log", type=Path, metavar="LOG", help="an MCAP flight log written by the recorder")
     p.add_argument(
-        "--speed", type=float, help="replay in real time times SPEED (default: sim clock, max speed)"
+        "--speed", type=positive_float, help="replay in real time times SPEED (default: sim clock, max speed)"
     )
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics (default all)")
     p.add_argument(
@@ -133,6 +134,8 @@ async def _run(graph, source, clock, total: int) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_output_file_or_new_folder(args.json, "--json")
     from rich.console import Console
     from rich.table import Table
 
