@@ -33,8 +33,39 @@ from typing import Any
 
 import numpy as np
 
-from actors.detector.factory import FLIGHT_UPSCALE
+from actors.detector.factory import FLIGHT_UPSCALE, default_model, flight_detector
+from actors.messages import Detections
+from actors.mission import Mission
+from actors.reconstruction.count import CountConfig, CountError, count_flight
+from actors.reconstruction.flight_data import TreeRef
+from actors.reconstruction.flight_log import load_flight_log, load_flight_truth
+from actors.reconstruction.outputs import tree_colour, write_outputs
+from actors.telemetry.actor import Telemetry, connect_telemetry
+from actors.telemetry.health import graph_health
+from actors.telemetry.mqtt import LinkConfig, parse_broker
+from actors.tracker.bytetrack import iou_matrix
+from canopy.errors import UsageError
+from canopy.scoring import depth_for, must_fruit, score_count
+from canopy.sim_flight import (
+    FlightOptions,
+    Scene,
+    nominal_duration_s,
+    run_flight,
+    write_truth,
+)
+from canopy.sim_flight import write_outputs as write_flight_outputs
 from sim.orchard_gen import OrchardLayout
+from sim.species import get_species
+from sim.studies import (
+    CameraConfig,
+    HeightsConfig,
+    OrchardConfig,
+    block_seed,
+    build_block,
+    heights_block,
+    run_blocks,
+    write_heights,
+)
 
 RGB_HFOV_DEG = 90.0  # the D455 colour camera the simulated flight renders
 
@@ -121,7 +152,6 @@ Progress = Callable[..., Any]  # a rich Progress (or anything with add_task/upda
 
 # ----------------------------------------------------------------------------------------- stages
 def heights_config(cfg: DemoConfig):
-    from sim.studies import CameraConfig, HeightsConfig, OrchardConfig
 
     return HeightsConfig(
         orchard=OrchardConfig(cfg.layout),
@@ -142,7 +172,6 @@ def heights_config(cfg: DemoConfig):
 
 def build_demo_orchard(cfg: DemoConfig):
     """The flown orchard: block 0 of the study (same parameters and seed, so the same trees)."""
-    from sim.studies import block_seed, build_block
 
     hc = heights_config(cfg)
     return build_block(hc.orchard, block_seed(hc.seed, 0))
@@ -150,7 +179,6 @@ def build_demo_orchard(cfg: DemoConfig):
 
 def run_study(cfg: DemoConfig, out: Path, progress: Callable[[int, int], None] | None = None) -> dict:
     """The heights study into `out/study`; returns its summary and the chosen mission's path."""
-    from sim.studies import heights_block, run_blocks, write_heights
 
     hc = heights_config(cfg)
     results = run_blocks(heights_block, hc, range(hc.blocks), progress=progress)
@@ -195,9 +223,6 @@ class _FlightWatch:
 
 def add_telemetry(graph, cfg: DemoConfig):
     """The telemetry actor on the flight graph: state, events and health to `cfg.mqtt`, commands in."""
-    from actors.telemetry.actor import Telemetry, connect_telemetry
-    from actors.telemetry.health import graph_health
-    from actors.telemetry.mqtt import LinkConfig, parse_broker
 
     host, port = parse_broker(cfg.mqtt)
     telemetry = graph.add(
@@ -221,7 +246,6 @@ def publish_count(cfg: DemoConfig, counted: dict, stamp_ns: int) -> dict:
 
     import aiomqtt
 
-    from actors.telemetry.mqtt import parse_broker
 
     host, port = parse_broker(cfg.mqtt)
     topic = f"canopy/{cfg.vehicle_id}/count"
@@ -246,15 +270,6 @@ def publish_count(cfg: DemoConfig, counted: dict, stamp_ns: int) -> dict:
 def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tuple[dict, dict]:
     """Fly the study's mission over the demo orchard with every actor; records `out/flight.mcap` and its
     truth, `out/truth.json`."""
-    from actors.mission import Mission
-    from canopy.sim_flight import (
-        FlightOptions,
-        Scene,
-        nominal_duration_s,
-        run_flight,
-        write_outputs,
-        write_truth,
-    )
 
     mission = Mission.load(mission_path)
     log = out / "flight.mcap"
@@ -296,7 +311,7 @@ def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tu
             "states_published": tel.published_states,
             **(tel.link.stats() if tel.link is not None else {}),
         }
-    write_outputs(out / "flight", summary, parts)
+    write_flight_outputs(out / "flight", summary, parts)
     shutil.copyfile(out / "flight" / "paths.png", out / "paths.png")
     write_truth(log, orchard, out / "truth.json")
     return summary, parts
@@ -304,7 +319,6 @@ def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tu
 
 def ideal_detections(frame_truth: list) -> dict:
     """The renderer's fruit boxes as detections (score 0.9, class 0): an ideal detector."""
-    from actors.messages import Detections
 
     out = {}
     for ft in frame_truth:
@@ -323,7 +337,6 @@ def detection_quality(detections: dict, frame_truth: list, iou_min: float = 0.5)
     """Per-frame boxes against the renderer's fruit boxes, one to one at IoU >= `iou_min`."""
     from scipy.optimize import linear_sum_assignment
 
-    from actors.tracker.bytetrack import iou_matrix
 
     tp = n_det = n_truth = 0
     for ft in frame_truth:
@@ -348,8 +361,6 @@ def detection_quality(detections: dict, frame_truth: list, iou_min: float = 0.5)
 
 def _model_detector(cfg: DemoConfig, config, info: dict[str, Any]) -> Callable:
     """The ONNX detector's `detect` for the demo's frames; what it is goes into `info`."""
-    from actors.detector.factory import default_model, flight_detector
-    from canopy.errors import UsageError
 
     conf = config.tracker.low_thresh if cfg.conf_threshold is None else cfg.conf_threshold
     try:
@@ -363,7 +374,6 @@ def _model_detector(cfg: DemoConfig, config, info: dict[str, Any]) -> Callable:
 
 def load_truth(out: Path):
     """The flight's simulation truth (`out/truth.json`, written by `fly`)."""
-    from actors.reconstruction.flight_log import load_flight_truth
 
     truth = load_flight_truth(out / "truth.json")
     if truth is None:
@@ -379,13 +389,6 @@ def count(
     plots."""
     import pycolmap
 
-    from actors.mission import Mission
-    from actors.reconstruction.count import CountConfig, count_flight
-    from actors.reconstruction.flight_data import TreeRef
-    from actors.reconstruction.flight_log import load_flight_log
-    from actors.reconstruction.outputs import write_outputs
-    from canopy.scoring import depth_for, must_fruit, score_count
-    from sim.species import get_species
 
     pycolmap.logging.minloglevel = 2
     tasks: dict[str, int] = {}
@@ -450,7 +453,6 @@ def plot_landmarks(plot: dict, summary: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.reconstruction.outputs import tree_colour
 
     cams, lm = np.asarray(plot["cameras"]).reshape(-1, 3), np.asarray(plot["landmarks"]).reshape(-1, 3)
     fx, ft = np.asarray(plot["fruit_xyz"]).reshape(-1, 3), np.asarray(plot["fruit_tree"])
@@ -725,7 +727,6 @@ def run_demo(cfg: DemoConfig, out: Path, console=None) -> dict:
     """Every stage; writes the report even when the flight collided or the count failed."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from actors.reconstruction.count import CountError
 
     out.mkdir(parents=True, exist_ok=True)
     times = StageTimes()
