@@ -528,10 +528,4 @@ async def count_after_landing(dg: DaemonGraph, echo: Callable[[str], None] = pri
         echo(f"canopy daemon: {recon.error}")
         return {"error": recon.error, "log": str(dg.log_path)}
     echo(f"canopy daemon: counted {r.count} fruit; {r.count_json}")
-    return {
-        "count": r.count,
-        "per_tree": r.per_tree,
-        "frames": r.frames,
-        "log": r.log,
-        "count_json": r.count_json,
-    }
+    return r.summary()

@@ -391,10 +391,4 @@ def count_recorded_flight(log: str | Path, mission: Mission, echo=print) -> dict
     r = recon.result
     if r is None:
         return {"error": recon.error, "log": str(log)}
-    return {
-        "count": r.count,
-        "per_tree": r.per_tree,
-        "frames": r.frames,
-        "log": r.log,
-        "count_json": r.count_json,
-    }
+    return r.summary()

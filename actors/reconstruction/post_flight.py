@@ -9,6 +9,7 @@ count's memory is returned to the system when it ends.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -28,6 +29,10 @@ class LogCount:
     frames: int
     log: str
     count_json: str
+
+    def summary(self) -> dict:
+        """What a flight's summary reports of its count."""
+        return dataclasses.asdict(self)
 
 
 def count_log(
