@@ -77,3 +77,14 @@ def check_output_file_or_new_folder(path: Path, option: str) -> None:
         parent = parent.parent
     if parent.exists() and not parent.is_dir():
         raise UsageError(f"{option} {path}: {parent} is a file, not a folder")
+
+
+def add_detector_arguments(p: argparse.ArgumentParser) -> None:
+    """--detector and --model, as the demo and `canopy eval count` take them."""
+    p.add_argument(
+        "--detector",
+        choices=["model", "ideal"],
+        default="model",
+        help="model: the ONNX detector (default models/fruit.onnx); ideal: the renderer's fruit boxes",
+    )
+    p.add_argument("--model", type=Path, help="detector ONNX model (default models/fruit.onnx)")

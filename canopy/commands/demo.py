@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError, check_output_dir
-from canopy.options import finite_float, nonneg_int
+from canopy.options import add_detector_arguments, finite_float, nonneg_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,13 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--vehicle-id", default="demo", help="vehicle id in the MQTT topics (default demo)")
     p.add_argument("--species", default="apple", help="walnut, orange, almond or apple (default apple)")
-    p.add_argument(
-        "--detector",
-        choices=["model", "ideal"],
-        default="model",
-        help="model: the ONNX detector (default models/fruit.onnx); ideal: the renderer's fruit boxes",
-    )
-    p.add_argument("--model", type=Path, help="detector ONNX model (default models/fruit.onnx)")
+    add_detector_arguments(p)
     p.add_argument(
         "--conf",
         type=finite_float,

@@ -8,6 +8,7 @@ from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 from canopy.errors import JobFailed, UsageError
+from canopy.options import add_detector_arguments, nonneg_int, positive_int
 
 OPTIONS = "eval_options.json"  # the run's options, so that --recount counts the kept log as it was flown
 KEPT = ("flight.mcap", "truth.json", "study/mission.json", OPTIONS)
@@ -29,23 +30,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "re-count the kept logs with --recount. Exits 1 if the flight collided or the count failed.",
     )
     c.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
-    c.add_argument("--seed", type=int, default=0, help="orchard and flight seed (default 0)")
+    c.add_argument("--seed", type=nonneg_int, default=0, help="orchard and flight seed (default 0)")
     c.add_argument("--species", default="apple", help="walnut, orange, almond or apple (default apple)")
-    c.add_argument("--rows", type=int, default=2, help="rows of trees (at least 2; default 2)")
-    c.add_argument("--trees-per-row", type=int, default=3, help="trees in each row (default 3)")
+    c.add_argument("--rows", type=positive_int, default=2, help="rows of trees (at least 2; default 2)")
+    c.add_argument("--trees-per-row", type=positive_int, default=3, help="trees in each row (default 3)")
     c.add_argument(
         "--estimator",
         choices=["vio", "truth"],
         default="vio",
         help="vio: fly and count on the visual-inertial estimate (default); truth: on the true poses",
     )
-    c.add_argument(
-        "--detector",
-        choices=["model", "ideal"],
-        default="model",
-        help="model: the ONNX detector (default models/fruit.onnx); ideal: the renderer's fruit boxes",
-    )
-    c.add_argument("--model", type=Path, help="detector ONNX model (default models/fruit.onnx)")
+    add_detector_arguments(c)
     c.add_argument(
         "--recount",
         action="store_true",
