@@ -27,9 +27,8 @@ def test_bad_options_exit_2_before_any_work(tmp_path, capsys):
     ):
         assert main(["eval", "count", "--out", str(out), *argv]) == 2, argv
         assert named in capsys.readouterr().err, argv
-    with pytest.raises(SystemExit) as exc:  # argparse's own check of a choice
-        main(["eval", "count", "--out", str(out), "--estimator", "gps"])
-    assert exc.value.code == 2 and "--estimator" in capsys.readouterr().err
+    assert main(["eval", "count", "--out", str(out), "--estimator", "gps"]) == 2  # argparse's own check
+    assert "--estimator" in capsys.readouterr().err
     assert not out.exists()
 
 

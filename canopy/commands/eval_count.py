@@ -7,7 +7,7 @@ import json
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
-from canopy.errors import JobFailed, UsageError
+from canopy.errors import JobFailed, UsageError, check_output_dir
 from canopy.options import add_detector_arguments, nonneg_int, positive_int
 
 OPTIONS = "eval_options.json"  # the run's options, so that --recount counts the kept log as it was flown
@@ -145,6 +145,7 @@ def main(args: argparse.Namespace) -> int:
     from canopy.demo import DemoError, count, load_truth
     from canopy.scoring import band_line
 
+    check_output_dir(args.out, "--out")
     cfg = _config(args)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
