@@ -53,11 +53,9 @@ def fit_yaw_alignment(src: np.ndarray, dst: np.ndarray) -> YawAlignment:
     return YawAlignment(yaw, dc - out.rotation @ sc)
 
 
-def paired_positions(
-    estimate: list[Odometry], truth: list[Odometry], span_ns: tuple[int, int] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """(estimated, true) positions at the estimate's stamps that lie within the truth's span (and within
-    `span_ns`, inclusive, when given); the truth is interpolated linearly between its stamps."""
+def paired_positions(estimate: list[Odometry], truth: list[Odometry]) -> tuple[np.ndarray, np.ndarray]:
+    """(estimated, true) positions at the estimate's stamps that lie within the truth's span; the truth
+    is interpolated linearly between its stamps."""
     if not estimate or not truth:
         return np.zeros((0, 3)), np.zeros((0, 3))
     ts = np.array([o.stamp_ns for o in truth], dtype=np.int64)
@@ -67,8 +65,6 @@ def paired_positions(
     es = np.array([o.stamp_ns for o in estimate], dtype=np.int64)
     ep = np.array([np.asarray(o.position_m, dtype=np.float64) for o in estimate]).reshape(-1, 3)
     inside = (es >= ts[0]) & (es <= ts[-1])
-    if span_ns is not None:
-        inside &= (es >= span_ns[0]) & (es <= span_ns[1])
     es, ep = es[inside], ep[inside]
     t = (es - ts[0]).astype(np.float64)  # relative stamps keep float64 exact at nanoseconds
     tt = (ts - ts[0]).astype(np.float64)

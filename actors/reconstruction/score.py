@@ -410,11 +410,7 @@ def score_flight(
 
     alignment, pairs = YawAlignment(), 0
     if odometry_est and odometry_true:
-        # the map was made from the poses while the cameras recorded: fit the drift over that span, not
-        # over takeoff and landing, where the estimate may stray in ways the map never saw
-        stamps = [int(f.stamp_ns) for f in frames]
-        span = (min(stamps), max(stamps)) if stamps else None
-        src, dst = paired_positions(odometry_est, odometry_true, span)
+        src, dst = paired_positions(odometry_est, odometry_true)
         pairs = len(src)
         if pairs:
             alignment = fit_yaw_alignment(src, dst)
