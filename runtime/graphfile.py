@@ -66,14 +66,14 @@ ACTOR_PACKAGES = ("actors", "sim")
 _MODULE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
-def import_actor_class(path: str, where: str) -> type[Actor]:
+def import_actor_class(path: str, where: str, packages: tuple[str, ...] = ACTOR_PACKAGES) -> type[Actor]:
     module_name, _, cls_name = path.partition(":")
     if not _MODULE_NAME.fullmatch(module_name) or not cls_name.isidentifier():
         raise GraphError(f"{where}.type: expected 'package.module:ClassName', got {path!r}")
-    if module_name.split(".")[0] not in ACTOR_PACKAGES:
+    if module_name.split(".")[0] not in packages:
         raise GraphError(
             f"{where}.type: {path!r} is outside the actor packages; expected a module under "
-            f"{' or '.join(ACTOR_PACKAGES)}"
+            f"{' or '.join(packages)}"
         )
     try:
         module = importlib.import_module(module_name)
@@ -85,7 +85,9 @@ def import_actor_class(path: str, where: str) -> type[Actor]:
     return cls
 
 
-def graph_from_dict(data: dict[str, Any], source: str = "<graph>") -> Graph:
+def graph_from_dict(
+    data: dict[str, Any], source: str = "<graph>", packages: tuple[str, ...] = ACTOR_PACKAGES
+) -> Graph:
     """Build a graph from parsed TOML; every error names the file and the key."""
     _check_keys(data, {"name", "actor", "connection", "watch", "seed"}, source)
     graph = Graph(name=str(data.get("name", Path(source).stem)))
@@ -94,7 +96,7 @@ def graph_from_dict(data: dict[str, Any], source: str = "<graph>") -> Graph:
         _check_keys(table, _ACTOR_KEYS, where)
         name = _require(table, "name", str, where)
         where = f"{source}: actor {name!r}"
-        cls = import_actor_class(_require(table, "type", str, where), where)
+        cls = import_actor_class(_require(table, "type", str, where), where, packages)
         params = table.get("params", {})
         if not isinstance(params, dict):
             raise GraphError(f"{where}.params: expected a table of keyword arguments")

@@ -91,7 +91,7 @@ def test_canopy_count_bad_input(tmp_path, capsys):
     assert main(["count", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2
     assert "does not exist" in capsys.readouterr().err
     (tmp_path / "f").mkdir()
-    (tmp_path / "f" / "flight.json").write_text('{"schema": "canopy.sim_flight/1", "frames": []}')
+    (tmp_path / "f" / "flight.json").write_text('{"schema": "canopy.flight/1", "frames": []}')
     assert main(["count", str(tmp_path / "f"), "--out", str(tmp_path / "o")]) == 2
     assert "missing 'cameras'" in capsys.readouterr().err
     # a truth recorded before the renderer kept visible shares cannot be scored fairly: refused first

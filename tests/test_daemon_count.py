@@ -19,7 +19,7 @@ import pytest
 from test_daemon import FORWARD, MODEL, _above, _Lines, _phase
 
 from actors.messages import CameraIntrinsics
-from sim.orchard_gen import build_orchard
+from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Renderer, look_at
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -35,8 +35,8 @@ def _orchard_video(path: Path, tree_s: float, blank_s: float, rate_hz: float) ->
     the simulator (what the forward camera sees while the vehicle waits on the ground), then `blank_s`
     of plain grey (once it flies: a still picture of the tree would not fit a camera that moves)."""
     orch = build_orchard(
-        1, 1, species="orange", seed=0, jitter_m=0.0, height_m=2.5, trunk_height_m=0.6,
-        fruit_count=40, leaf_density=0.15, ground_margin_m=3.0,
+        OrchardLayout(species="orange", rows=1, trees_per_row=1, jitter_m=0.0), 0, height_m=2.5,
+        trunk_height_m=0.6, fruit_count=40, leaf_density=0.15, ground_margin_m=3.0,
     )  # fmt: skip
     tx, ty = orch.trees[0].trunk_xy
     renderer = Renderer(orch, threads=1)

@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
-from canopy.flight import FlightOptions, check_waypoints, make_scene
 
 from canopy.cli import main
+from canopy.sim_flight import FlightOptions, check_waypoints, make_scene
 
 
 @pytest.fixture(scope="module")

@@ -466,7 +466,7 @@ def test_recorder_and_telemetry_from_a_graph_file(tmp_path):
             {"from": "flight.odom", "to": "tel.odometry", "policy": "latest"},
         ],
     }
-    g = graph_from_dict(data, "inline.toml")
+    g = graph_from_dict(data, "inline.toml", packages=("actors", "test_recorder"))
     clock = SimClock()
     asyncio.run(g.run(clock, duration_s=2))
     clock.close()

@@ -2,7 +2,7 @@
 
 A flight directory::
 
-    flight.json        {"schema": "canopy.sim_flight/1",
+    flight.json        {"schema": "canopy.flight/1",
                         "cameras":  [{"name", "width", "height", "fx", "fy", "cx", "cy",
                                       "distortion": [k1, k2, p1, p2, k3], "body_from_camera": 4x4}],
                         "frames":   [{"stamp_ns", "camera", "image": "frames/left/000001.png"}],
@@ -32,7 +32,7 @@ from actors.messages import CameraIntrinsics, Detections, FruitTruth, Odometry, 
 from actors.reconstruction.flight_data import CameraInfo, FlightData, FrameRef, TreeRef
 from actors.reconstruction.score import FlightTruth, FruitTable
 
-SCHEMA = "canopy.sim_flight/1"
+SCHEMA = "canopy.flight/1"
 
 
 class FlightFormatError(ValueError):

@@ -96,7 +96,7 @@ def _truth(args: argparse.Namespace):
     from canopy.scoring import scorable
 
     if args.truth is not None and not args.truth.is_file():
-        raise UsageError(f"--truth {args.truth}: no such file")
+        raise UsageError(f"--truth {args.truth} does not exist")
     if args.truth is None and not args.flight.is_dir():
         return None
     try:

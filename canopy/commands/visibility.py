@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from canopy.errors import UsageError
-from canopy.options import check_output_file_or_new_folder, finite_float, positive_int
+from canopy.options import check_output_file_or_new_folder, positive_int
 
 POSES_KEYS = ("world_from_camera", "hfov_deg", "vfov_deg", "max_depth_m")
 
@@ -61,7 +61,7 @@ def load_poses(path: Path) -> tuple[np.ndarray, float, float, float]:
                 raise UsageError(
                     f"--poses: {path} lacks {', '.join(missing)}; expected keys {', '.join(POSES_KEYS)}"
                 )
-            w = np.asarray(data["world_from_camera"], dtype=finite_float)
+            w = np.asarray(data["world_from_camera"], dtype=float)
             optics = [data[k] for k in POSES_KEYS[1:]]
     except UsageError:
         raise
@@ -78,7 +78,7 @@ def load_poses(path: Path) -> tuple[np.ndarray, float, float, float]:
         raise UsageError(f"--poses: {path}: world_from_camera[{bad[0]}] is not a rigid transform")
     vals = []
     for k, a in zip(POSES_KEYS[1:], optics):
-        a = np.asarray(a, dtype=finite_float)
+        a = np.asarray(a, dtype=float)
         if a.size != 1 or not np.isfinite(a).all():
             raise UsageError(f"--poses: {path}: {k} must be one finite number, got shape {a.shape}")
         vals.append(float(a.reshape(-1)[0]))
