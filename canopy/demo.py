@@ -100,6 +100,7 @@ class DemoConfig:
     detector_upscale: float = FLIGHT_UPSCALE  # frames are detected at twice their size: fruit are 5-15 px
     mqtt: str | None = None  # HOST[:PORT]
     foxglove: LiveConfig | None = None  # the flight's channels live to Foxglove
+    record_stereo: bool = False  # the stereo pair in the log too (what `canopy bench onboard` replays)
     vehicle_id: str = "demo"
     quick: bool = False
 
@@ -273,6 +274,7 @@ def fly(cfg: DemoConfig, orchard, mission_path: Path, out: Path, bar=None) -> tu
         rgb_rate_hz=cfg.rgb_rate_hz,
         max_speed_mps=cfg.max_speed_mps,
         record=str(log),
+        record_stereo=cfg.record_stereo,
         live=cfg.foxglove,
     )
     limit_s = opts.time_factor * nominal_duration_s(mission, opts.max_speed_mps) + 5.0

@@ -27,8 +27,9 @@ def _mission() -> Mission:
     )
 
 
-def write_flight(path, stereo: bool = True) -> None:
-    """A vehicle at rest before a textured wall 3 m away: IMU 400 Hz, stereo and depth 15 Hz, RGB 5 Hz."""
+def write_flight(path, stereo: bool = True, cameras: tuple[str, ...] = ("rgb",)) -> None:
+    """A vehicle at rest before a textured wall 3 m away: IMU 400 Hz, stereo and depth 15 Hz, RGB 5 Hz
+    from each of `cameras`."""
     rng = np.random.default_rng(0)
     intr = M.CameraIntrinsics.from_fov(160, 120, 80.0)
     texture = (rng.random((120, 200)) * 255).astype(np.uint8)
@@ -45,7 +46,8 @@ def write_flight(path, stereo: bool = True) -> None:
         records.append(("/depth", M.DepthFrame(t, np.full((120, 160), 3.0, np.float32), intr), t))
     for k in range(int(SECONDS * 5)):
         t = int(k * 2e8)
-        records.append(("/rgb", M.RgbFrame(t, "front", np.dstack([texture[:, :160]] * 3), intr), t))
+        for cam in cameras:
+            records.append((f"/{cam}", M.RgbFrame(t, "front", np.dstack([texture[:, :160]] * 3), intr), t))
     records.sort(key=lambda r: r[2])
     log = McapLogWriter(path, fsync=False, metadata={"mission": json.dumps(_mission().to_dict())})
     log.write_many(records)
@@ -91,3 +93,16 @@ def test_bench_onboard_refuses_a_log_without_the_stereo_pair(tmp_path, capsys):
     assert "/stereo" in err and "--record-stereo" in err and "Traceback" not in err
     assert main(["bench", "onboard"]) == 2
     assert "FLIGHT" in capsys.readouterr().err
+
+
+def test_bench_onboard_records_every_camera_of_a_rig_and_previews_the_first(tmp_path):
+    from canopy.bench.onboard import build
+
+    flight = tmp_path / "flight.mcap"
+    write_flight(flight, cameras=("rgb_right", "rgb_left"))
+    graph, source = build(flight, 1.0, tmp_path)
+    feeds = {(c.src, c.dst) for c in graph.connections}
+    assert ("replay.rgb_left", "detector.frames") in feeds
+    assert ("replay.rgb_right", "detector.frames") not in feeds
+    assert {("replay.rgb_left", "recorder.rgb_left"), ("replay.rgb_right", "recorder.rgb_right")} <= feeds
+    assert {"/rgb_left", "/rgb_right"} <= set(source.infos)

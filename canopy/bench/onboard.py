@@ -1,9 +1,10 @@
 """The onboard graph in real time on a recorded flight: `canopy bench onboard FLIGHT.mcap`.
 
-The log's sensor streams (IMU, stereo pair, depth, and one RGB camera if recorded) go back out at their
+The log's sensor streams (IMU, stereo pair, depth, and its RGB cameras if recorded) go back out at their
 recorded times on the wall clock, restamped onto it, into the graph the vehicle runs (`add_vehicle`:
-estimator, planner, controller, flight manager; the detector and the count preview; the recorder, to a
-scratch file). Channel policies, capacities and the estimate deadline are the vehicle's own.
+estimator, planner, controller, flight manager; the detector and the count preview on the first RGB
+camera; the recorder of every stream, to a scratch file). Channel policies, capacities and the
+estimate deadline are the vehicle's own.
 
 Open loop: the controller's setpoints cannot move the recorded vehicle, so the autopilot link is
 replaced by a sink with its ports (`NullAutopilot`) that takes everything and answers nothing; the
@@ -36,7 +37,7 @@ from actors.messages import AutopilotRequest, FlightControllerState, Odometry, P
 from actors.mission import Mission
 from actors.reconstruction.flight_data import TreeRef
 from actors.recorder.reader import log_info
-from actors.recorder.replay import ReplaySource
+from actors.recorder.replay import ReplaySource, topic_port
 from canopy.bench import BenchResult
 from canopy.errors import UsageError
 from canopy.vehicle_config import DaemonSection
@@ -187,8 +188,8 @@ def build(log: Path, speed: float, scratch: Path):
             f"FLIGHT {log}: no mission in the log's metadata (canopy fly and the daemon record it)"
         )
     mission = Mission.from_dict(json.loads(mission_json))
-    rgb = "/rgb" in infos
-    topics = [*NEEDED, *(["/rgb"] if rgb else [])]
+    cameras = rgb_topics(infos)
+    topics = [*NEEDED, *cameras]
     source = ReplaySource("replay", log, topics=topics, speed=speed, restamp=True)
     g = Graph("onboard-replay")
     g.add(source)
@@ -201,19 +202,28 @@ def build(log: Path, speed: float, scratch: Path):
         "trajectory": "manager.trajectory",
         "events": ["manager.events"],
     }
-    if rgb:
+    if cameras:
         from actors.detector.actor import DetectorActor
         from actors.detector.factory import DEFAULT_MODEL
         from actors.detector.yolo import DetectorConfig
 
+        # the vehicle's preview detects on one camera; every camera is still recorded
+        preview = f"replay.{topic_port(cameras[0])}"
         g.add(DetectorActor("detector", DetectorConfig(DEFAULT_MODEL)))
-        g.connect("replay.rgb", "detector.frames", "drop_oldest", 1)  # as the daemon wires it
+        g.connect(preview, "detector.frames", "drop_oldest", 1)  # as the daemon wires it
         add_count_preview(
-            g, TreeRef.from_mission(mission), "detector.detections", "replay.rgb", "estimator.odometry"
+            g, TreeRef.from_mission(mission), "detector.detections", preview, "estimator.odometry"
         )
-        sources.update(detections="detector.detections", rgb="replay.rgb")
-    add_recorder(g, scratch / "onboard.mcap", sources, capacity={"rgb": 8}, images="jpeg")
+        sources["detections"] = "detector.detections"
+        sources.update({topic_port(t): f"replay.{topic_port(t)}" for t in cameras})
+    capacity = {topic_port(t): 8 for t in cameras}
+    add_recorder(g, scratch / "onboard.mcap", sources, capacity=capacity, images="jpeg")
     return g, source
+
+
+def rgb_topics(infos) -> list[str]:
+    """The log's RGB cameras (`/rgb`, or `/rgb_<name>` for a rig), the preview's camera first."""
+    return sorted((t for t in infos if t == "/rgb" or t.startswith("/rgb_")), key=lambda t: (t != "/rgb", t))
 
 
 def _pct(values: list[float]) -> dict[str, float | None]:
@@ -290,6 +300,7 @@ def _measure(log: Path, speed: float) -> dict[str, Any]:
         "estimator_p99_ms": actors["estimator"]["p99_ms"],
         "planner_p99_ms": actors["planner"]["p99_ms"],
         "detector_fps": detections / wall_s if "detector" in graph.actors else None,
+        "rgb_cameras": rgb_topics(source.infos),  # replayed and recorded; the first feeds the detector
         "rgb_dropped": dropped("detector.frames"),
         **{f"{k}_dropped": dropped(dst) for k, dst in STREAMS.items()},
         **{f"{k}_sent": ch[dst].sent for k, dst in STREAMS.items()},  # into the actor's queue

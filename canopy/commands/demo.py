@@ -50,6 +50,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="fly on the simulator's true state instead of VIO (for planner-only runs)",
     )
+    p.add_argument(
+        "--record-stereo",
+        action="store_true",
+        help="record the stereo pair too, so that `canopy bench onboard DIR/flight.mcap` can replay the "
+        "demo-sized flight (both RGB cameras, stereo, depth, IMU) into the onboard graph; about 1.6 MB "
+        "more per second of flight",
+    )
     p.set_defaults(func=main)
 
 
@@ -81,6 +88,7 @@ def main(args: argparse.Namespace) -> int:
         foxglove=args.foxglove,
         vehicle_id=args.vehicle_id,
         estimator="truth" if args.truth_estimator else "vio",
+        record_stereo=args.record_stereo,
     )
     announce_live(args.foxglove)
     cfg = DemoConfig.quick_config(**kw) if args.quick else DemoConfig(**kw)
