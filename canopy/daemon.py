@@ -267,6 +267,8 @@ def add_sensors(g: Graph, cfg: VehicleConfig, rates: dict[str, str], restart: Re
                 accel_rate_hz=d455.accel_rate_hz,
                 emitter=d455.emitter,
                 max_depth_m=d455.max_depth_m,
+                stereo_binning=d455.stereo_binning,
+                depth_binning=d455.depth_binning,
                 body_from_camera=_pose_or_identity(d455.body_from_camera),
                 camera_from_imu=None
                 if d455.camera_from_imu is None

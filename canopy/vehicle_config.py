@@ -160,6 +160,14 @@ class D455Section:
         choices=("off", "on"),
     )
     max_depth_m: float = setting(6.0, "depth beyond this is reported invalid (0)", unit="m", gt=0)
+    stereo_binning: int = setting(
+        1, "infrared pair binned k x k (mean) for the estimator: 1, 2 or 4", choices=(1, 2, 4)
+    )
+    depth_binning: int = setting(
+        1,
+        "depth binned k x k (nearest valid return) for the planner: 1, 2, 4 or 8",
+        choices=(1, 2, 4, 8),
+    )
     body_from_camera: Matrix4 | None = setting(
         None,
         "4x4 pose of the depth / left infrared camera (OpenCV axes) in the body (FLU); m",

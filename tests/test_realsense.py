@@ -5,11 +5,17 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from actors.messages import DepthFrame, StereoFrame
 from actors.realsense import actor as rs_actor
 from actors.realsense.convert import (
     DeviceClockMapper,
+    bin_mean,
+    bin_nearest,
+    binned_intrinsics,
     body_from_imu_rotation,
     depth_to_metres,
     extrinsic_matrix,
@@ -46,6 +52,58 @@ def test_frameset_to_depth_and_stereo_messages():
     assert (intr.fx, intr.fy, intr.cx, intr.cy) == (400.0, 401.0, 3.9, 2.8)
     with pytest.raises(ValueError, match="infrared 2: expected 8x6"):
         video_messages(0, z, left, right[:5], 0.001, 6.0, intr, 0.095, FORWARD)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    k=st.sampled_from([1, 2, 4]),
+    depth=hnp.arrays(np.float32, (9, 13), elements=st.sampled_from([0.0, 0.3, 1.25, 2.0, 5.5])),
+)
+def test_depth_binning_keeps_each_blocks_nearest_return_against_a_loop(k, depth):
+    got = bin_nearest(depth, k)
+    assert got.shape == (9 // k, 13 // k) and got.dtype == np.float32
+    for i in range(9 // k):
+        for j in range(13 // k):
+            block = depth[i * k : (i + 1) * k, j * k : (j + 1) * k]
+            valid = block[block > 0]
+            assert got[i, j] == (valid.min() if valid.size else 0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(k=st.sampled_from([1, 2, 4]), img=hnp.arrays(np.uint8, (8, 12)))
+def test_infrared_binning_is_the_block_mean(k, img):
+    got = bin_mean(img, k)
+    want = img.reshape(8 // k, k, 12 // k, k).astype(float).mean(axis=(1, 3))
+    assert got.shape == want.shape
+    assert np.abs(got.astype(float) - want).max() <= 0.5 + 1e-9  # rounded to the nearest level
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    k=st.sampled_from([2, 4, 8]),
+    p=st.tuples(st.floats(-1.5, 1.5), st.floats(-1.0, 1.0), st.floats(0.3, 8.0)),
+)
+def test_binned_intrinsics_project_a_point_into_its_block(k, p):
+    intr = intrinsics_from_rs(640, 480, 383.2, 382.9, 318.4, 241.7, None)
+    x, y, z = p
+    u, v = intr.fx * x / z + intr.cx, intr.fy * y / z + intr.cy
+    b = binned_intrinsics(intr, k)
+    ub, vb = b.fx * x / z + b.cx, b.fy * y / z + b.cy
+    # pixel u covers [u - 0.5, u + 0.5); its block is floor((u + 0.5) / k), whose centre is that index
+    assert ub == pytest.approx((u + 0.5) / k - 0.5) and vb == pytest.approx((v + 0.5) / k - 0.5)
+    assert (b.width, b.height) == (640 // k, 480 // k)
+
+
+def test_binned_frameset_has_the_benched_sizes():
+    intr = intrinsics_from_rs(640, 480, 383.0, 383.0, 319.5, 239.5, None)
+    z = np.full((480, 640), 3000, np.uint16)
+    z[:4, :4] = [[0, 0, 0, 0], [0, 2000, 0, 0], [0, 0, 0, 0], [0, 0, 0, 9000]]  # one near return, one far
+    ir = np.full((480, 640), 90, np.uint8)
+    depth, stereo = video_messages(5, z, ir, ir, 0.001, 6.0, intr, 0.095, FORWARD, 2, 4)
+    assert depth.depth_m.shape == (120, 160) and stereo.left.shape == stereo.right.shape == (240, 320)
+    assert depth.depth_m[0, 0] == pytest.approx(2.0) and depth.depth_m[1, 1] == pytest.approx(3.0)
+    assert (depth.intrinsics.width, stereo.intrinsics.width) == (160, 320)
+    assert stereo.intrinsics.fx == pytest.approx(191.5) and depth.intrinsics.cx == pytest.approx(79.5)
 
 
 def test_extrinsics_column_major_and_inverse():

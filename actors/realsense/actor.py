@@ -60,6 +60,8 @@ class D455Actor(Actor):
         body_from_camera=None,
         camera_from_imu=None,
         queue_size: int = 256,
+        stereo_binning: int = 1,
+        depth_binning: int = 1,
     ) -> None:
         super().__init__(name)
         if emitter not in ("off", "on"):
@@ -71,6 +73,7 @@ class D455Actor(Actor):
         self.gyro_hz, self.accel_hz = int(gyro_rate_hz), int(accel_rate_hz)
         self.emitter = emitter
         self.max_depth_m = float(max_depth_m)
+        self.stereo_binning, self.depth_binning = int(stereo_binning), int(depth_binning)
         self.body_from_camera = np.asarray(
             body_from_camera if body_from_camera is not None else _FORWARD, float
         )
@@ -127,7 +130,11 @@ class D455Actor(Actor):
         self.pipeline = pipeline
         name = device.get_info(rs.camera_info.name)
         serial = device.get_info(rs.camera_info.serial_number)
-        return f"{name} {serial}: {w}x{h} at {self.video_hz} Hz, baseline {self.baseline_m * 1000:.1f} mm"
+        sb, db = self.stereo_binning, self.depth_binning
+        return (
+            f"{name} {serial}: {w}x{h} at {self.video_hz} Hz (infrared out at {w // sb}x{h // sb}, depth "
+            f"at {w // db}x{h // db}), baseline {self.baseline_m * 1000:.1f} mm"
+        )
 
     def _on_frame(self, frame: Any) -> None:
         """librealsense's thread: copy out, never block."""
@@ -217,6 +224,8 @@ class D455Actor(Actor):
                 self.intrinsics,
                 self.baseline_m,
                 self.body_from_camera,
+                self.stereo_binning,
+                self.depth_binning,
             )
             await self.depth.send(depth)
             await self.stereo.send(stereo)

@@ -3,6 +3,9 @@
 - depth: z16 counts times the depth scale, in metres; 0 (no return) and anything past `max_depth_m`
   become 0, the "invalid" of `DepthFrame`;
 - intrinsics: `rs2_intrinsics` (fx, fy, ppx, ppy, coeffs) to `CameraIntrinsics`;
+- binning: the onboard graph is proven in real time (`canopy bench onboard`) at 320 x 240 infrared and
+  160 x 120 depth, so a 640 x 480 stream is binned 2 x 2 for the estimator (mean) and 4 x 4 for the
+  planner (nearest valid return: a block is as near as its nearest surface);
 - extrinsics: `rs2_extrinsics` holds a column-major 3x3 rotation and a translation in metres, mapping
   points of the "from" stream into the "to" stream: `p_to = R p_from + t`;
 - IMU axes: librealsense reports the D455's gyro and accelerometer in the depth camera's axes
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 from collections import deque
 
+import cv2
 import numpy as np
 
 from actors.messages import CameraIntrinsics
@@ -34,6 +38,40 @@ def intrinsics_from_rs(
     """`rs2_intrinsics` fields -> CameraIntrinsics (D4xx depth and infrared are rectified: no distortion)."""
     dist = tuple(float(c) for c in list(coeffs)[:5]) if coeffs is not None else (0.0,) * 5
     return CameraIntrinsics(int(width), int(height), float(fx), float(fy), float(ppx), float(ppy), dist)
+
+
+def binned_intrinsics(intr: CameraIntrinsics, k: int) -> CameraIntrinsics:
+    """The intrinsics of an image binned k x k (pixel centres: a block's centre is its new pixel's)."""
+    if k == 1:
+        return intr
+    return CameraIntrinsics(
+        intr.width // k,
+        intr.height // k,
+        intr.fx / k,
+        intr.fy / k,
+        (intr.cx + 0.5) / k - 0.5,
+        (intr.cy + 0.5) / k - 0.5,
+        intr.distortion,
+    )
+
+
+def bin_mean(img: np.ndarray, k: int) -> np.ndarray:
+    """(H, W) uint8 -> (H // k, W // k), each pixel its k x k block's mean (OpenCV's area resampling)."""
+    if k == 1:
+        return img
+    h, w = img.shape[0] // k, img.shape[1] // k
+    return cv2.resize(img[: h * k, : w * k], (w, h), interpolation=cv2.INTER_AREA)
+
+
+def bin_nearest(depth_m: np.ndarray, k: int) -> np.ndarray:
+    """(H, W) metres, 0 invalid -> (H // k, W // k), each pixel its block's nearest valid depth (0 if
+    the block has none): binning never hides an obstacle from the planner."""
+    if k == 1:
+        return depth_m
+    h, w = depth_m.shape[0] // k, depth_m.shape[1] // k
+    blocks = depth_m[: h * k, : w * k].reshape(h, k, w, k)
+    near = np.where(blocks > 0, blocks, np.inf).min(axis=(1, 3))
+    return np.where(np.isfinite(near), near, 0.0).astype(np.float32)
 
 
 def extrinsic_matrix(rotation_col_major, translation_m) -> np.ndarray:
@@ -95,8 +133,11 @@ def video_messages(
     intrinsics: CameraIntrinsics,
     baseline_m: float,
     body_from_camera: np.ndarray,
+    stereo_binning: int = 1,
+    depth_binning: int = 1,
 ):
-    """One D455 frameset -> (DepthFrame, StereoFrame). Depth is registered to the left infrared camera."""
+    """One D455 frameset -> (DepthFrame, StereoFrame), each binned by its factor. Depth is registered to
+    the left infrared camera."""
     from actors.messages import DepthFrame, StereoFrame
 
     shape = (intrinsics.height, intrinsics.width)
@@ -107,6 +148,9 @@ def video_messages(
         if img.dtype != np.uint8:
             raise ValueError(f"{name}: expected y8 (uint8), got {img.dtype}")
     body = np.asarray(body_from_camera, float)
-    depth = DepthFrame(stamp_ns, depth_to_metres(z16, depth_scale_m, max_depth_m), intrinsics, body)
-    stereo = StereoFrame(stamp_ns, ir_left, ir_right, intrinsics, float(baseline_m), body)
+    metres = bin_nearest(depth_to_metres(z16, depth_scale_m, max_depth_m), depth_binning)
+    depth = DepthFrame(stamp_ns, metres, binned_intrinsics(intrinsics, depth_binning), body)
+    left, right = bin_mean(ir_left, stereo_binning), bin_mean(ir_right, stereo_binning)
+    stereo_intr = binned_intrinsics(intrinsics, stereo_binning)
+    stereo = StereoFrame(stamp_ns, left, right, stereo_intr, float(baseline_m), body)
     return depth, stereo
