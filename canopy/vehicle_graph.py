@@ -130,7 +130,9 @@ def add_vehicle(
     graph.connect("autopilot.state", "manager.fc_state", policy="drop_oldest", capacity=16, feedback=True)
     graph.connect("autopilot.state", "controller.fc_state", policy="drop_oldest", capacity=16, feedback=True)
     graph.connect("estimator.events", "manager.alerts", policy="drop_oldest", capacity=16)
-    graph.watch("manager.odometry", s.estimate_deadline_s)
+    # the VIO levels itself on init_s of IMU at rest before its first estimate
+    startup_s = s.vio.init_s if s.estimator_mode == "vio" else 0.0
+    graph.watch("manager.odometry", s.estimate_deadline_s, startup_s=startup_s)
     graph.on_failsafe(manager.failsafe)
     return {
         "estimator": est,

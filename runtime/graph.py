@@ -48,6 +48,7 @@ class _Watch:
     port: str
     deadline_s: float
     failsafe: bool
+    startup_s: float = 0.0
 
 
 @dataclass
@@ -117,12 +118,16 @@ class Graph:
         self.connections.append(conn)
         return conn
 
-    def watch(self, port: str, deadline_s: float, failsafe: bool = True) -> None:
-        """Flag the stream into input `port` when it is older than `deadline_s` (a fault by default)."""
+    def watch(self, port: str, deadline_s: float, failsafe: bool = True, startup_s: float = 0.0) -> None:
+        """Flag the stream into input `port` when it is older than `deadline_s` (a fault by default).
+        Before its first message it has `startup_s` more, from when the graph is up (a producer that
+        must gather data before its first output, as the VIO levelling itself at rest)."""
         self._port(port, "input")
         if not (isinstance(deadline_s, (int, float)) and math.isfinite(deadline_s) and deadline_s > 0):
             raise GraphError(f"watch {port}: deadline_s must be a finite number > 0, got {deadline_s!r}")
-        self.watches.append(_Watch(port, float(deadline_s), bool(failsafe)))
+        if not (isinstance(startup_s, (int, float)) and math.isfinite(startup_s) and startup_s >= 0):
+            raise GraphError(f"watch {port}: startup_s must be a finite number >= 0, got {startup_s!r}")
+        self.watches.append(_Watch(port, float(deadline_s), bool(failsafe), float(startup_s)))
 
     def on_failsafe(self, hook: FailsafeHook) -> None:
         self.failsafe_hooks.append(hook)
@@ -191,11 +196,13 @@ class Graph:
         trace = trace if trace is not None else Trace()
         channels = self._wire(clock, seed, trace)
         sup = Supervisor(clock, dict(self.policies))
+        sup.expect(order, self.sources())
         self.supervisor = sup
         for hook in self.failsafe_hooks:
             sup.on_failsafe(hook)
         for w in self.watches:
-            sup.watch(channels.get(w.port) or self._port(w.port, "input").channel, w.deadline_s, w.failsafe)
+            channel = channels.get(w.port) or self._port(w.port, "input").channel
+            sup.watch(channel, w.deadline_s, w.failsafe, w.startup_s)
         self._stop = asyncio.Event()
         if self._stop_requested:
             self._stop.set()

@@ -72,6 +72,7 @@ class Watchdog:
     deadline_ns: int
     failsafe: bool = True
     stale: bool = False
+    startup_ns: int = 0  # more time before the stream's first message
 
 
 FailsafeHook = Callable[[str], Awaitable[None] | None]
@@ -86,6 +87,30 @@ class Supervisor:
     watchdogs: list[Watchdog] = field(default_factory=list)
     failsafe_hooks: list[FailsafeHook] = field(default_factory=list)
     failsafe_reasons: list[str] = field(default_factory=list)
+    # Until every actor has been set up once, sources wait and no stream is judged stale: a model
+    # loading or a kernel compiling must neither starve the graph's first messages nor read as a fault.
+    setting_up: set[str] = field(default_factory=set)
+    sources: set[str] = field(default_factory=set)
+    _up_waiters: list[Any] = field(default_factory=list)
+
+    def expect(self, actors, sources) -> None:
+        """The actors to be set up before the graph is up, and those (no inputs) that wait for it."""
+        self.setting_up, self.sources = set(actors), set(sources)
+
+    async def graph_up(self) -> None:
+        """Return once every expected actor has been set up (its first setup returned or failed)."""
+        if self.setting_up:
+            fut = self.clock.new_future()
+            self._up_waiters.append(fut)
+            await fut
+
+    def _set_up(self, name: str) -> None:
+        if name in self.setting_up:
+            self.setting_up.discard(name)
+            if not self.setting_up:
+                for fut in self._up_waiters:
+                    self.clock.wake(fut)
+                self._up_waiters.clear()
 
     def _event(self, source: str, kind: str, text: str) -> None:
         self.events.append(SupervisorEvent(self.clock.now_ns(), source, kind, text))
@@ -103,8 +128,10 @@ class Supervisor:
             if inspect.isawaitable(result):
                 await result
 
-    def watch(self, channel: Channel, deadline_s: float, failsafe: bool = True) -> Watchdog:
-        dog = Watchdog(channel, s_to_ns(deadline_s), failsafe)
+    def watch(
+        self, channel: Channel, deadline_s: float, failsafe: bool = True, startup_s: float = 0.0
+    ) -> Watchdog:
+        dog = Watchdog(channel, s_to_ns(deadline_s), failsafe, startup_ns=s_to_ns(startup_s))
         self.watchdogs.append(dog)
         return dog
 
@@ -115,7 +142,12 @@ class Supervisor:
         while True:
             health.status = "running"
             try:
-                await actor.setup()
+                try:
+                    await actor.setup()
+                finally:
+                    self._set_up(actor.name)
+                if actor.name in self.sources:
+                    await self.graph_up()
                 await actor.run()
                 health.status = "finished"
                 return
@@ -141,19 +173,26 @@ class Supervisor:
                 await self.clock.sleep(s_to_ns(delay))
 
     async def run_watchdogs(self, started_ns: int) -> None:
-        """Check every watched stream at a quarter of the tightest deadline."""
+        """Check every watched stream at a quarter of the tightest deadline, from when the graph is up."""
         if not self.watchdogs:
             return
+        await self.graph_up()
+        started_ns = max(started_ns, self.clock.now_ns())
         period = max(1, min(d.deadline_ns for d in self.watchdogs) // 4)
         while True:
             await self.clock.sleep(period)
             now = self.clock.now_ns()
             for dog in self.watchdogs:
-                last = dog.channel.last_put_ns if dog.channel.last_put_ns is not None else started_ns
-                age = now - last
+                last = dog.channel.last_put_ns
+                age = now - last if last is not None else now - started_ns - dog.startup_ns
                 if age > dog.deadline_ns and not dog.stale:
                     dog.stale = True
-                    text = f"no message for {age / 1e9:.3f} s (deadline {dog.deadline_ns / 1e9:.3f} s)"
+                    text = (
+                        f"no message for {age / 1e9:.3f} s (deadline {dog.deadline_ns / 1e9:.3f} s)"
+                        if last is not None
+                        else f"no message {(now - started_ns) / 1e9:.3f} s after start (allowed "
+                        f"{(dog.startup_ns + dog.deadline_ns) / 1e9:.3f} s)"
+                    )
                     self._event(dog.channel.name, "stale", text)
                     if dog.failsafe:
                         await self.failsafe(f"stream {dog.channel.name} is stale: {text}")

@@ -131,6 +131,68 @@ def test_a_stale_stream_trips_its_watchdog():
     assert len(hooked) == 1 and "planner.samples is stale" in hooked[0]
 
 
+class SlowStart(Collector):
+    """A consumer whose setup takes a while (a model loading, a kernel compiling)."""
+
+    async def setup(self):
+        await self.clock.sleep(int(0.8e9))
+
+
+class LateStart(Actor):
+    """An estimator that needs `first_s` of data before its first output, then sends at 50 Hz."""
+
+    out = Output(Sample)
+
+    def __init__(self, name, first_s):
+        super().__init__(name, rate_hz=50.0)
+        self.first_s = first_s
+
+    async def tick(self):
+        if self.clock.now_ns() >= self.first_s * 1e9:
+            await self.out.send(Sample(self.clock.now_ns(), np.zeros(1)))
+
+
+def test_sources_start_once_every_actor_is_set_up():
+    g = Graph("barrier")
+    g.add(NoiseSource("imu", rate_hz=100.0, dim=1))
+    slow = g.add(SlowStart("model"))
+    g.connect("imu.out", "model.samples", policy="block", capacity=4)
+    asyncio.run(g.run(SimClock(), duration_s=1.5))
+    # nothing was sent while the model loaded: its first sample is from after its setup, none lost
+    assert slow.received and slow.received[0].stamp_ns >= 0.8e9
+    assert len(slow.received) >= 60
+
+
+class SlowHeartbeat(Heartbeat):
+    async def setup(self):
+        await self.clock.sleep(int(0.8e9))
+
+
+def test_a_slow_setup_is_not_a_stale_stream():
+    g = Graph("watch-setup")
+    g.add(SlowHeartbeat("est", rate_hz=50.0))
+    g.add(Collector("planner"))
+    g.connect("est.out", "planner.ticks", policy="latest")
+    g.watch("planner.ticks", deadline_s=0.5)
+    result = asyncio.run(g.run(SimClock(), duration_s=2.0))
+    assert not [e for e in result.events if e.kind == "stale"]
+
+
+def test_a_watch_allows_its_startup_before_the_first_message_and_no_more():
+    def run(startup_s, first_s):
+        g = Graph("watch-startup")
+        g.add(LateStart("est", first_s))
+        g.add(Collector("manager"))
+        g.connect("est.out", "manager.samples", policy="latest")
+        g.watch("manager.samples", deadline_s=0.5, startup_s=startup_s)
+        return [e for e in asyncio.run(g.run(SimClock(), duration_s=2.5)).events if e.kind == "stale"]
+
+    assert len(run(0.0, 0.7)) == 1  # 0.7 s without a message is past a 0.5 s deadline
+    assert run(0.5, 0.7) == []  # within the allowance: the estimator was still levelling
+    late = run(0.5, 1.4)  # a first message 1.4 s after start is past 0.5 + 0.5 s
+    assert len(late) == 1 and "after start" in late[0].text and 1.0e9 <= late[0].stamp_ns <= 1.2e9
+
+
 def test_stop_drains_block_inputs_before_stopping_a_slow_recorder():
     g = Graph("drain")
     src = g.add(NoiseSource("imu", rate_hz=200.0, dim=2))

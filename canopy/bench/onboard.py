@@ -4,7 +4,8 @@ The log's sensor streams (IMU, stereo pair, depth, and its RGB cameras if record
 recorded times on the wall clock, restamped onto it, into the graph the vehicle runs (`add_vehicle`:
 estimator, planner, controller, flight manager; the detector and the count preview on the first RGB
 camera; the recorder of every stream, to a scratch file). Channel policies, capacities and the
-estimate deadline are the vehicle's own.
+estimate deadline are the vehicle's own. The detector infers on all cores but one, so that the flight
+actors always keep a core.
 
 Open loop: the controller's setpoints cannot move the recorded vehicle, so the autopilot link is
 replaced by a sink with its ports (`NullAutopilot`) that takes everything and answers nothing; the
@@ -173,6 +174,12 @@ class LatencyMeter:
         return wrapped
 
 
+def detector_threads(cores: int) -> int:
+    """The preview detector's inference threads: all but one of the cores, so that the flight actors
+    always keep one (the preview has no deadline; the estimate has 0.5 s)."""
+    return max(1, cores - 1)
+
+
 def build(log: Path, speed: float, scratch: Path):
     """The onboard graph fed by the replay of `log`; returns (graph, replay source)."""
     try:
@@ -209,7 +216,8 @@ def build(log: Path, speed: float, scratch: Path):
 
         # the vehicle's preview detects on one camera; every camera is still recorded
         preview = f"replay.{topic_port(cameras[0])}"
-        g.add(DetectorActor("detector", DetectorConfig(DEFAULT_MODEL)))
+        threads = detector_threads(len(os.sched_getaffinity(0)))
+        g.add(DetectorActor("detector", DetectorConfig(DEFAULT_MODEL, intra_op_threads=threads)))
         g.connect(preview, "detector.frames", "drop_oldest", 1)  # as the daemon wires it
         add_count_preview(
             g, TreeRef.from_mission(mission), "detector.detections", preview, "estimator.odometry"
@@ -274,6 +282,7 @@ def _measure(log: Path, speed: float) -> dict[str, Any]:
             clock.close()
         wall_s, cpu_s = time.monotonic() - t0, time.process_time() - c0
     ch = result.channels
+    previewed = "detector" in graph.actors
     updates = graph.actors["estimator"].image_update_ns  # wall time of each, waits for a worker included
     counts = {t: i.count for t, i in source.infos.items()}
 
@@ -299,8 +308,9 @@ def _measure(log: Path, speed: float) -> dict[str, Any]:
         "replay_max_lag_ms": source.max_lag_ns / 1e6,
         "estimator_p99_ms": actors["estimator"]["p99_ms"],
         "planner_p99_ms": actors["planner"]["p99_ms"],
-        "detector_fps": detections / wall_s if "detector" in graph.actors else None,
+        "detector_fps": detections / wall_s if previewed else None,
         "rgb_cameras": rgb_topics(source.infos),  # replayed and recorded; the first feeds the detector
+        "detector_threads": graph.actors["detector"].config.intra_op_threads if previewed else None,
         "rgb_dropped": dropped("detector.frames"),
         **{f"{k}_dropped": dropped(dst) for k, dst in STREAMS.items()},
         **{f"{k}_sent": ch[dst].sent for k, dst in STREAMS.items()},  # into the actor's queue
