@@ -87,6 +87,7 @@ Frame = namedtuple(
 )
 # meta: pyramids, growth attempts, lookups, piece-pyramid tests, cache entries
 _MCOUNT, _MGROW, _MLOOKUPS, _MTESTS, _MENTRIES = 0, 1, 2, 3, 4
+PRECHECK_SAMPLES = 8  # times at which `blocked_at` looks for a ball no pyramid could hold
 NEED_ROOM = -2  # a kernel stopped before a trajectory that might not fit; make room and call again
 _MARGIN_M = 1e-9  # how far inside a pyramid a ball must be to be held (see _holds)
 
@@ -572,7 +573,9 @@ def _free_rows(f, c, t_from, t_to, out, start, ws):
     for i in range(start, len(c)):
         if not has_room(f):
             return i
-        out[i] = trajectory_free(f, c[i], t_from[i], t_to[i], ws, 0)
+        out[i] = not blocked_at(f, c[i], t_from[i], t_to[i], PRECHECK_SAMPLES, -1.0) and trajectory_free(
+            f, c[i], t_from[i], t_to[i], ws, 0
+        )
     return len(c)
 
 
@@ -643,6 +646,51 @@ def _cached(f, key, u, v, required):
 
 
 @kernel
+def _may_fit(f, x, y, z):
+    """False only if no pyramid can hold the ball at (x, y, z): a pyramid holding it spans, in the image,
+    at least the ball's footprint (the pixels between the rays through x -+ r and y -+ r at depth z),
+    inside the image, and its base is no nearer than z + r, so every footprint pixel is at least z + r
+    deep. Slack (1e-4 px, 1e-6 m) towards True keeps the answer sound under rounding; True when unsure."""
+    if not (z > 1e-6 and np.isfinite(x) and np.isfinite(y)):
+        return True
+    r = f.fparams[0]
+    fx, fy, cx, cy = f.camera[0], f.camera[1], f.camera[2], f.camera[3]
+    w, h = f.depth.shape[1], f.depth.shape[0]
+    # a holding rectangle [u0, u1] x [v0, v1] has u0 <= a, u1 >= b, v0 <= c, v1 >= d
+    a = np.floor(fx * (x - r) / z + cx + 0.5 + 1e-4)
+    b = np.ceil(fx * (x + r) / z + cx - 0.5 - 1e-4)
+    c = np.floor(fy * (y - r) / z + cy + 0.5 + 1e-4)
+    d = np.ceil(fy * (y + r) / z + cy - 0.5 - 1e-4)
+    if a < 0 or b > w - 1 or c < 0 or d > h - 1:
+        return False
+    if a > b or c > d:
+        return True
+    return _columns_min(f.by_v, int(a), int(b), int(c), int(d)) >= z + r - 1e-6
+
+
+@kernel
+def blocked_at(f, c, t_from, t_to, samples, p0_clear_m):
+    """Whether, at one of `samples` times evenly spaced from t_to back to t_from, the trajectory c (3, D)
+    (camera frame) puts the ball where no pyramid can hold it (`_may_fit`), at a time the pyramid check
+    covers: depth beyond the near field and, when p0_clear_m >= 0, at least p0_clear_m from the start
+    p(t_from) (as past the start's free radius, with 1e-3 m to spare). True means `trajectory_free` is
+    False, found without growing a pyramid."""
+    near = f.fparams[1] + 1e-3
+    x0, y0, z0 = axis_at(c, 0, t_from), axis_at(c, 1, t_from), axis_at(c, 2, t_from)
+    clear2 = (p0_clear_m + 1e-3) ** 2
+    for s in range(samples):
+        t = t_to - s * (t_to - t_from) / max(samples - 1, 1)
+        x, y, z = axis_at(c, 0, t), axis_at(c, 1, t), axis_at(c, 2, t)
+        if not z >= near:
+            continue
+        if p0_clear_m >= 0 and not (x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2 >= clear2:
+            continue
+        if not _may_fit(f, x, y, z):
+            return True
+    return False
+
+
+@kernel
 def _lookup(f, x, y, z, exclude):
     """Index of a pyramid holding the vehicle ball at (x, y, z), never `exclude`; -1 if none. Coarse to
     fine: the block's pyramid for the point's depth bin at two sizes, then one for its own pixel."""
@@ -655,6 +703,8 @@ def _lookup(f, x, y, z, exclude):
     vf = np.floor(fy * y / z + cy + 0.5)
     if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
         return -1
+    if not _may_fit(f, x, y, z):
+        return -1  # nothing to grow: no pyramid could hold it
     u, v = int(uf), int(vf)
     r = f.fparams[0]
     bins, span = f.iparams[4], f.iparams[5]

@@ -38,7 +38,9 @@ from actors.planner.jit import kernel
 from actors.planner.polyroots import WORKSPACE
 from actors.planner.pyramids import (
     NEED_ROOM,
+    PRECHECK_SAMPLES,
     PyramidSet,
+    blocked_at,
     exit_time,
     has_room,
     surface_points,
@@ -355,6 +357,8 @@ def _first_passing(
             continue
         counts[1] += 1
         to_camera(c, rot, origin, cc)
+        if blocked_at(frame, cc, 0.0, t, PRECHECK_SAMPLES, free_m):
+            continue
         if trajectory_free(frame, cc, exit_time(c, t, free_m, ws, 0), t, ws, 0):
             return i, n + 1
     return -1, len(order)
