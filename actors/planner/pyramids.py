@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from actors.messages import CameraIntrinsics
-from actors.planner.jit import allocating, kernel
+from actors.planner.jit import kernel
 from actors.planner.nearfield import build_grid, stretch_free
 from actors.planner.polyroots import WORKSPACE, horner, roots_on, to_unit, unit_nonneg
 
@@ -120,9 +120,11 @@ class PyramidSet:
         # the prepared depth image and its min tables live in buffers reused across frames (see _Buffers)
         buffers = _BUFFERS.take(depth.shape)
         weakref.finalize(self, _BUFFERS.give, depth.shape, buffers)
-        self._depth, by_v, by_u = buffers
-        # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free)
-        deepest = _prepare(np.ascontiguousarray(depth), float(invalid_depth_m), self._depth)
+        self._depth, by_v, by_u, self._points, row = buffers
+        # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free; a negative
+        # depth is no different)
+        invalid = max(float(invalid_depth_m), 0.0)
+        deepest = _prepare(np.ascontiguousarray(depth), invalid, self._depth, by_v, by_u, row)
         self.k = intrinsics
         self.radius_m = float(radius_m)
         self.block_px = int(block_px)
@@ -184,11 +186,12 @@ class PyramidSet:
         """The arrays the kernels take, with the depth tables and the near-field grid built."""
         f = self._frame
         if not self._tables:
-            _min_tables(f.depth, f.by_v, f.by_u)
+            _min_tables(f.by_v, f.by_u)
             self._tables = True
         if not self._grid:
             k = self.k
-            pts = backproject(f.depth, k.fx, k.fy, k.cx, k.cy, self.near_depth_m + self.radius_m + 0.2)
+            reach = self.near_depth_m + self.radius_m + 0.2
+            pts = self._points[: _backproject_into(f.depth, k.fx, k.fy, k.cx, k.cy, reach, self._points)]
             if self.remembered is not None and len(self.remembered):
                 pts = np.vstack([pts, self.remembered])
             origin, cell, dims, start, sorted_pts = build_grid(pts, self.radius_m)
@@ -271,22 +274,24 @@ class PyramidSet:
 
 
 class _Buffers:
-    """The large arrays of a frame's pyramid set (the prepared depth image and its min tables, 2.5 MB at
-    160 x 120), kept per image shape and handed to the next frame's set: allocated afresh each frame
-    they cost more in page faults than the tables take to fill. A set gives its buffers back when it is
-    collected; a few sets alive at once get buffers of their own."""
+    """The large arrays of a frame's pyramid set (the prepared depth image, its min tables and room for
+    its near points, 3 MB at 160 x 120), kept per image shape and handed to the next frame's set:
+    allocated afresh each frame they cost more in page faults than the tables take to fill. A set gives
+    its buffers back when it is collected; a few sets alive at once get buffers of their own."""
 
     def __init__(self, keep: int = 4) -> None:
         self.keep = keep
-        self.free: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self.free: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
 
-    def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
+        """(depth (H, W), by_v, by_u, points (H W, 3), a row's scratch (W,))."""
         free = self.free.get(shape)
         if free:
             return free.pop()
         h, w = shape
         by_v = np.empty((_table_levels(h), h, w), np.float32)
-        return np.empty((h, w)), by_v, np.empty((_table_levels(w), h, w), np.float32)
+        by_u = np.empty((_table_levels(w), h, w), np.float32)
+        return np.empty((h, w)), by_v, by_u, np.empty((h * w, 3)), np.empty(w)
 
     def give(self, shape: tuple[int, int], buffers) -> None:
         free = self.free.setdefault(shape, [])
@@ -314,7 +319,9 @@ def _pyramid(row: np.ndarray) -> Pyramid:
 
 def surface_points(depth_m: np.ndarray, k: CameraIntrinsics, max_depth_m: float, voxel_m: float = 0.05):
     """Valid pixels no deeper than `max_depth_m`, back-projected (camera frame), one per voxel: (N, 3)."""
-    pts = backproject(np.asarray(depth_m, float), k.fx, k.fy, k.cx, k.cy, max_depth_m)
+    depth = np.ascontiguousarray(depth_m, dtype=float)
+    pts = np.empty((depth.size, 3))
+    pts = pts[: _backproject_into(depth, k.fx, k.fy, k.cx, k.cy, max_depth_m, pts)]
     if len(pts):
         _, first = np.unique(np.floor(pts / voxel_m).astype(np.int64), axis=0, return_index=True)
         pts = pts[np.sort(first)]
@@ -344,30 +351,38 @@ def start_exit_time(coeffs: np.ndarray, duration_s: np.ndarray, radius_m: float)
 
 
 @kernel
-def _prepare(depth, invalid_depth_m, out):
-    """Into out: the depth image with non-finite and non-positive pixels replaced; returns the deepest."""
-    deepest = 0.0
-    for v in range(depth.shape[0]):
-        for u in range(depth.shape[1]):
-            d = depth[v, u]
-            if not (np.isfinite(d) and d > 0):
-                d = invalid_depth_m
-            out[v, u] = d
-            deepest = max(deepest, d)
-    return deepest
-
-
-@allocating
-def backproject(depth, fx, fy, cx, cy, max_depth_m):
-    """Pixels with a finite depth in (0, max_depth_m], row-major, as camera-frame points (N, 3)."""
+def _prepare(depth, invalid_depth_m, out, by_v, by_u, row):
+    """Into out: the depth image with non-finite and non-positive pixels replaced; into the first level
+    of the min tables (see _min_tables): those depths as float32, rounded towards the camera. Returns the
+    deepest. row (W,) is scratch. (The loops are elementwise so that they vectorise.)"""
     h, w = depth.shape
-    n = 0
+    for u in range(w):
+        row[u] = 0.0
     for v in range(h):
         for u in range(w):
             d = depth[v, u]
-            if d > 0 and d <= max_depth_m:
-                n += 1
-    out = np.empty((n, 3))
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            out[v, u] = d
+            by_v[0, v, u] = np.float32(d)
+            row[u] = d if d > row[u] else row[u]  # each column's deepest
+    # rounded down: a float32 above its depth (positive: invalid_depth_m >= 0) steps to the next below it
+    bits_v, bits_u = by_v[0].view(np.int32), by_u[0].view(np.int32)
+    for v in range(h):
+        for u in range(w):
+            b = bits_v[v, u] - np.int32(by_v[0, v, u] > out[v, u])
+            bits_v[v, u] = b
+            bits_u[v, u] = b
+    deepest = 0.0
+    for u in range(w):
+        deepest = max(deepest, row[u])
+    return deepest
+
+
+@kernel
+def _backproject_into(depth, fx, fy, cx, cy, max_depth_m, out):
+    """Into out (at least H W rows): pixels with a finite depth in (0, max_depth_m], row-major, as
+    camera-frame points; returns how many."""
+    h, w = depth.shape
     i = 0
     for v in range(h):
         for u in range(w):
@@ -377,7 +392,7 @@ def backproject(depth, fx, fy, cx, cy, max_depth_m):
                 out[i, 1] = (v - cy) / fy * d
                 out[i, 2] = d
                 i += 1
-    return out
+    return i
 
 
 @kernel
@@ -756,31 +771,36 @@ def _table_levels(n: int) -> int:
 
 
 @kernel
-def _min_tables(depth, by_v, by_u):
-    """Into by_v, by_u: 1-D sparse tables of the depth image, down the columns (by_v[a, v, u] is the
-    least depth of rows v .. v + 2^a - 1 in column u) and along the rows (by_u[b, v, u], columns
-    u .. u + 2^b - 1), so that the least depth of a strip is two lookups per column (or row) of it.
-    The tables are float32 (half the memory to fill and to read), each depth rounded towards the camera:
-    exact for a sensor's float32 depth, and never deeper than the image otherwise."""
-    h, w = depth.shape
-    for v in range(h):
-        for u in range(w):
-            d = depth[v, u]
-            d32 = np.float32(d)
-            if d32 > d:
-                d32 = np.nextafter(d32, np.float32(-np.inf))
-            by_v[0, v, u] = d32
-            by_u[0, v, u] = d32
-    for a in range(1, by_v.shape[0]):
-        half = 1 << (a - 1)
-        for v in range(h - (1 << a) + 1):
-            for u in range(w):
-                by_v[a, v, u] = min(by_v[a - 1, v, u], by_v[a - 1, v + half, u])
-    for b in range(1, by_u.shape[0]):
-        half = 1 << (b - 1)
-        for v in range(h):
-            for u in range(w - (1 << b) + 1):
-                by_u[b, v, u] = min(by_u[b - 1, v, u], by_u[b - 1, v, u + half])
+def _min_tables(by_v, by_u):
+    """Levels 1 on of by_v, by_u from their first (`_prepare`): 1-D sparse tables of the depth image,
+    down the columns (by_v[a, v, u] is the least depth of rows v .. v + 2^a - 1 in column u) and along
+    the rows (by_u[b, v, u], columns u .. u + 2^b - 1), so that the least depth of a strip is two lookups
+    per column (or row) of it. The tables are float32 (half the memory to fill and to read), each depth
+    rounded towards the camera: exact for a sensor's float32 depth, and never deeper than the image
+    otherwise. Each level is one elementwise pass over the flat image (along the rows, the last 2^b - 1
+    entries of a row mix in the next row; no strip reads them)."""
+    levels, h, w = by_v.shape
+    n = h * w
+    flat = by_v.reshape(levels * n)
+    for a in range(1, levels):
+        src, m = (a - 1) * n, (h - (1 << a) + 1) * w
+        shift = (1 << (a - 1)) * w
+        _min_of(flat[src : src + m], flat[src + shift : src + shift + m], flat[a * n : a * n + m])
+    levels = by_u.shape[0]
+    flat = by_u.reshape(levels * n)
+    for b in range(1, levels):
+        src, shift = (b - 1) * n, 1 << (b - 1)
+        m = n - shift
+        _min_of(flat[src : src + m], flat[src + shift : src + shift + m], flat[b * n : b * n + m])
+
+
+@kernel
+def _min_of(a, b, out):
+    """out = elementwise min(a, b) (no NaN here). A kernel of its own, on three 1-D views: so that the
+    loop vectorises."""
+    for i in range(len(out)):
+        x, y = a[i], b[i]
+        out[i] = x if x < y else y
 
 
 @kernel
