@@ -66,9 +66,10 @@ class Pyramid:
 Frame = namedtuple(
     "Frame",
     [
-        "depth",  # (H, W) with invalid pixels replaced
-        "by_v",  # sparse tables of column minima (see _min_tables)
+        "by_v",  # by_v[0]: the depth image, invalid pixels replaced; the rest, sparse tables of column
+        # minima, built once direct scans of by_v[0] have cost as much (see _strip_min)
         "by_u",  # ... and of row minima
+        "colmin",  # scratch (W,) for a direct scan's column minima
         "pyr",  # (capacity, 17): u0, u1, v0, v1, base depth, the four inward normals (4 x 3)
         "keys",  # open-addressing hash of cache keys (-1 empty) ...
         "vals",  # ... to pyramid indices (-1: none could be grown there)
@@ -76,7 +77,7 @@ Frame = namedtuple(
         "camera",  # fx, fy, cx, cy, width, height
         "fparams",  # radius, near depth, deepest pixel, the two levels' depth bins
         "iparams",  # the two levels' block sizes, initial growth step, near samples, bins, key span,
-        # and the most pieces a trajectory may be cut into
+        # the most pieces a trajectory may be cut into, and the pixels to scan before building tables
         "g_origin",  # the near-field grid (nearfield.build_grid)
         "g_cell",
         "g_dims",
@@ -85,8 +86,9 @@ Frame = namedtuple(
         "steps",  # scratch for the growth: each side's step
     ],
 )
-# meta: pyramids, growth attempts, lookups, piece-pyramid tests, cache entries
-_MCOUNT, _MGROW, _MLOOKUPS, _MTESTS, _MENTRIES = 0, 1, 2, 3, 4
+# meta: pyramids, growth attempts, lookups, piece-pyramid tests, cache entries, pixels scanned
+# directly, whether the min tables are built
+_MCOUNT, _MGROW, _MLOOKUPS, _MTESTS, _MENTRIES, _MSCANNED, _MTABLES = 0, 1, 2, 3, 4, 5, 6
 PRECHECK_SAMPLES = 8  # times at which `blocked_at` looks for a ball no pyramid could hold
 NEED_ROOM = -2  # a kernel stopped before a trajectory that might not fit; make room and call again
 _MARGIN_M = 1e-9  # how far inside a pyramid a ball must be to be held (see _holds)
@@ -120,11 +122,16 @@ class PyramidSet:
         # the prepared depth image and its min tables live in buffers reused across frames (see _Buffers)
         buffers = _BUFFERS.take(depth.shape)
         weakref.finalize(self, _BUFFERS.give, depth.shape, buffers)
-        self._depth, by_v, by_u, self._points, row = buffers
+        by_v, by_u, self._points, row, colmin = buffers
         # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free; a negative
         # depth is no different)
-        invalid = max(float(invalid_depth_m), 0.0)
-        deepest = _prepare(np.ascontiguousarray(depth), invalid, self._depth, by_v, by_u, row)
+        invalid = max(float(invalid_depth_m), 0.0) + 0.0
+        depth = np.ascontiguousarray(depth)
+        deepest = _prepare(depth, invalid, by_v, row)
+        # the near surface points, for the near-field grid (built when first needed)
+        reach = float(near_depth_m) + float(radius_m) + 0.2
+        k = intrinsics
+        self._near = _backproject_into(depth, invalid, k.fx, k.fy, k.cx, k.cy, reach, self._points)
         self.k = intrinsics
         self.radius_m = float(radius_m)
         self.block_px = int(block_px)
@@ -137,19 +144,31 @@ class PyramidSet:
         levels = ((4 * self.block_px, 2 * self.depth_bin_m), (self.block_px, self.depth_bin_m))
         bins = int(deepest // self.depth_bin_m) + 1  # beyond: deeper than any pixel, nothing grows
         span = max(bins, int(deepest * 100) + 2)
-        k = intrinsics
+        h, w = depth.shape
+        # direct scans until they have read as many pixels as the tables take to fill: at most twice
+        # the cheaper of the two on any frame
+        scan_budget = (by_v.shape[0] + by_u.shape[0]) * h * w
         self._frame = Frame(
-            depth=self._depth,
             by_v=by_v,
             by_u=by_u,
+            colmin=colmin,
             pyr=np.empty((256, 17)),
             keys=np.full(1024, -1, np.int64),
             vals=np.empty(1024, np.int64),
-            meta=np.zeros(5, np.int64),
+            meta=np.zeros(7, np.int64),
             camera=np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], float),
             fparams=np.array([self.radius_m, self.near_depth_m, deepest, levels[0][1], levels[1][1]]),
             iparams=np.array(
-                [levels[0][0], levels[1][0], int(initial_step_px), self.near_samples, bins, span, max_pieces]
+                [
+                    levels[0][0],
+                    levels[1][0],
+                    int(initial_step_px),
+                    self.near_samples,
+                    bins,
+                    span,
+                    max_pieces,
+                    scan_budget,
+                ]
             ),
             g_origin=np.zeros(3),
             g_cell=1.0,
@@ -158,7 +177,6 @@ class PyramidSet:
             g_pts=np.zeros((0, 3)),
             steps=np.zeros(4, np.int64),
         )
-        self._tables = False
         self._grid = False
 
     # -- state ---------------------------------------------------------------------------
@@ -183,15 +201,10 @@ class PyramidSet:
         return [_pyramid(row) for row in self._frame.pyr[: len(self)]]
 
     def frame(self) -> Frame:
-        """The arrays the kernels take, with the depth tables and the near-field grid built."""
+        """The arrays the kernels take, with the near-field grid built."""
         f = self._frame
-        if not self._tables:
-            _min_tables(f.by_v, f.by_u)
-            self._tables = True
         if not self._grid:
-            k = self.k
-            reach = self.near_depth_m + self.radius_m + 0.2
-            pts = self._points[: _backproject_into(f.depth, k.fx, k.fy, k.cx, k.cy, reach, self._points)]
+            pts = self._points[: self._near]
             if self.remembered is not None and len(self.remembered):
                 pts = np.vstack([pts, self.remembered])
             origin, cell, dims, start, sorted_pts = build_grid(pts, self.radius_m)
@@ -274,8 +287,8 @@ class PyramidSet:
 
 
 class _Buffers:
-    """The large arrays of a frame's pyramid set (the prepared depth image, its min tables and room for
-    its near points, 3 MB at 160 x 120), kept per image shape and handed to the next frame's set:
+    """The large arrays of a frame's pyramid set (the prepared depth image with its min tables, and room
+    for its near points, 1.6 MB at 160 x 120), kept per image shape and handed to the next frame's set:
     allocated afresh each frame they cost more in page faults than the tables take to fill. A set gives
     its buffers back when it is collected; a few sets alive at once get buffers of their own."""
 
@@ -284,14 +297,14 @@ class _Buffers:
         self.free: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
 
     def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
-        """(depth (H, W), by_v, by_u, points (H W, 3), a row's scratch (W,))."""
+        """(by_v, by_u, points (H W, 3), a row's scratch (W,) in float64 and in float32)."""
         free = self.free.get(shape)
         if free:
             return free.pop()
         h, w = shape
         by_v = np.empty((_table_levels(h), h, w), np.float32)
         by_u = np.empty((_table_levels(w), h, w), np.float32)
-        return np.empty((h, w)), by_v, by_u, np.empty((h * w, 3)), np.empty(w)
+        return by_v, by_u, np.empty((h * w, 3)), np.empty(w), np.empty(w, np.float32)
 
     def give(self, shape: tuple[int, int], buffers) -> None:
         free = self.free.setdefault(shape, [])
@@ -321,7 +334,7 @@ def surface_points(depth_m: np.ndarray, k: CameraIntrinsics, max_depth_m: float,
     """Valid pixels no deeper than `max_depth_m`, back-projected (camera frame), one per voxel: (N, 3)."""
     depth = np.ascontiguousarray(depth_m, dtype=float)
     pts = np.empty((depth.size, 3))
-    pts = pts[: _backproject_into(depth, k.fx, k.fy, k.cx, k.cy, max_depth_m, pts)]
+    pts = pts[: _backproject_into(depth, 0.0, k.fx, k.fy, k.cx, k.cy, max_depth_m, pts)]
     if len(pts):
         _, first = np.unique(np.floor(pts / voxel_m).astype(np.int64), axis=0, return_index=True)
         pts = pts[np.sort(first)]
@@ -351,10 +364,10 @@ def start_exit_time(coeffs: np.ndarray, duration_s: np.ndarray, radius_m: float)
 
 
 @kernel
-def _prepare(depth, invalid_depth_m, out, by_v, by_u, row):
-    """Into out: the depth image with non-finite and non-positive pixels replaced; into the first level
-    of the min tables (see _min_tables): those depths as float32, rounded towards the camera. Returns the
-    deepest. row (W,) is scratch. (The loops are elementwise so that they vectorise.)"""
+def _prepare(depth, invalid_depth_m, by_v, row):
+    """Into by_v[0]: the depth image, non-finite and non-positive pixels replaced (invalid_depth_m >= 0),
+    as float32 rounded towards the camera (exact for a sensor's float32 depth, and never deeper than the
+    image otherwise). Returns the deepest. row (W,) is scratch. (Elementwise loops: they vectorise.)"""
     h, w = depth.shape
     for u in range(w):
         row[u] = 0.0
@@ -362,16 +375,15 @@ def _prepare(depth, invalid_depth_m, out, by_v, by_u, row):
         for u in range(w):
             d = depth[v, u]
             d = d if (d > 0) & (d < np.inf) else invalid_depth_m
-            out[v, u] = d
             by_v[0, v, u] = np.float32(d)
             row[u] = d if d > row[u] else row[u]  # each column's deepest
-    # rounded down: a float32 above its depth (positive: invalid_depth_m >= 0) steps to the next below it
-    bits_v, bits_u = by_v[0].view(np.int32), by_u[0].view(np.int32)
+    # rounded down: a float32 above its depth (positive) steps to the next float32 below it
+    bits = by_v[0].view(np.int32)
     for v in range(h):
         for u in range(w):
-            b = bits_v[v, u] - np.int32(by_v[0, v, u] > out[v, u])
-            bits_v[v, u] = b
-            bits_u[v, u] = b
+            d = depth[v, u]
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            bits[v, u] -= np.int32(by_v[0, v, u] > d)
     deepest = 0.0
     for u in range(w):
         deepest = max(deepest, row[u])
@@ -379,14 +391,22 @@ def _prepare(depth, invalid_depth_m, out, by_v, by_u, row):
 
 
 @kernel
-def _backproject_into(depth, fx, fy, cx, cy, max_depth_m, out):
-    """Into out (at least H W rows): pixels with a finite depth in (0, max_depth_m], row-major, as
-    camera-frame points; returns how many."""
+def _backproject_into(depth, invalid_depth_m, fx, fy, cx, cy, max_depth_m, out):
+    """Into out (at least H W rows): pixels with a depth in (0, max_depth_m] (non-finite and
+    non-positive ones at invalid_depth_m), row-major, as camera-frame points; returns how many."""
     h, w = depth.shape
     i = 0
     for v in range(h):
+        near = 0  # counted first (a loop that vectorises): most rows have no pixel this near
         for u in range(w):
             d = depth[v, u]
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            near += (d > 0) & (d <= max_depth_m)
+        if near == 0:
+            continue
+        for u in range(w):
+            d = depth[v, u]
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
             if d > 0 and d <= max_depth_m:
                 out[i, 0] = (u - cx) / fx * d
                 out[i, 1] = (v - cy) / fy * d
@@ -670,7 +690,7 @@ def _may_fit(f, x, y, z):
         return True
     r = f.fparams[0]
     fx, fy, cx, cy = f.camera[0], f.camera[1], f.camera[2], f.camera[3]
-    w, h = f.depth.shape[1], f.depth.shape[0]
+    h, w = f.by_v.shape[1], f.by_v.shape[2]
     # a holding rectangle [u0, u1] x [v0, v1] has u0 <= a, u1 >= b, v0 <= c, v1 >= d
     a = np.floor(fx * (x - r) / z + cx + 0.5 + 1e-4)
     b = np.ceil(fx * (x + r) / z + cx - 0.5 - 1e-4)
@@ -680,7 +700,7 @@ def _may_fit(f, x, y, z):
         return False
     if a > b or c > d:
         return True
-    return _columns_min(f.by_v, int(a), int(b), int(c), int(d)) >= z + r - 1e-6
+    return _strip_at_least(f, int(a), int(b), int(c), int(d), z + r - 1e-6)
 
 
 @kernel
@@ -713,7 +733,7 @@ def _lookup(f, x, y, z, exclude):
     if not z > 1e-6:
         return -1
     fx, fy, cx, cy = f.camera[0], f.camera[1], f.camera[2], f.camera[3]
-    w, h = f.depth.shape[1], f.depth.shape[0]
+    h, w = f.by_v.shape[1], f.by_v.shape[2]
     uf = np.floor(fx * x / z + cx + 0.5)
     vf = np.floor(fy * y / z + cy + 0.5)
     if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
@@ -772,7 +792,7 @@ def _table_levels(n: int) -> int:
 
 @kernel
 def _min_tables(by_v, by_u):
-    """Levels 1 on of by_v, by_u from their first (`_prepare`): 1-D sparse tables of the depth image,
+    """by_v, by_u from the depth image in by_v[0] (`_prepare`): 1-D sparse tables of the depth image,
     down the columns (by_v[a, v, u] is the least depth of rows v .. v + 2^a - 1 in column u) and along
     the rows (by_u[b, v, u], columns u .. u + 2^b - 1), so that the least depth of a strip is two lookups
     per column (or row) of it. The tables are float32 (half the memory to fill and to read), each depth
@@ -782,6 +802,9 @@ def _min_tables(by_v, by_u):
     levels, h, w = by_v.shape
     n = h * w
     flat = by_v.reshape(levels * n)
+    flat_u = by_u.reshape(by_u.shape[0] * n)
+    for i in range(n):
+        flat_u[i] = flat[i]
     for a in range(1, levels):
         src, m = (a - 1) * n, (h - (1 << a) + 1) * w
         shift = (1 << (a - 1)) * w
@@ -801,6 +824,63 @@ def _min_of(a, b, out):
     for i in range(len(out)):
         x, y = a[i], b[i]
         out[i] = x if x < y else y
+
+
+@kernel
+def _tables_ready(f, pixels):
+    """Whether the min tables are there to answer a strip of `pixels`; if not, the strip is counted as
+    scanned directly, and the tables are built once the scans have read `iparams[7]` pixels."""
+    if f.meta[_MTABLES] == 0 and f.meta[_MSCANNED] >= f.iparams[7]:
+        _min_tables(f.by_v, f.by_u)
+        f.meta[_MTABLES] = 1
+    if f.meta[_MTABLES] == 1:
+        return True
+    f.meta[_MSCANNED] += pixels
+    return False
+
+
+@kernel
+def _strip_at_least(f, u0, u1, v0, v1, req):
+    """Whether every pixel of [u0, u1] x [v0, v1] is at least req deep (as its float32 in by_v[0])."""
+    if _tables_ready(f, (u1 - u0 + 1) * (v1 - v0 + 1)):
+        return _tables_min(f, u0, u1, v0, v1) >= req
+    # compared in float32 (twice the lanes): x >= req exactly when x >= the least float32 >= req
+    req32 = np.float32(req)
+    if req32 < req:
+        req32 = np.nextafter(req32, np.float32(np.inf))
+    for v in range(v0, v1 + 1):
+        nearer = 0
+        for u in range(u0, u1 + 1):
+            nearer += f.by_v[0, v, u] < req32
+        if nearer:
+            return False
+    return True
+
+
+@kernel
+def _strip_min(f, u0, u1, v0, v1):
+    """The least depth of [u0, u1] x [v0, v1] (as float32 in by_v[0])."""
+    if _tables_ready(f, (u1 - u0 + 1) * (v1 - v0 + 1)):
+        return _tables_min(f, u0, u1, v0, v1)
+    cm = f.colmin
+    for u in range(u0, u1 + 1):
+        cm[u] = f.by_v[0, v0, u]
+    for v in range(v0 + 1, v1 + 1):
+        for u in range(u0, u1 + 1):
+            x = f.by_v[0, v, u]
+            cm[u] = x if x < cm[u] else cm[u]
+    m = np.inf
+    for u in range(u0, u1 + 1):
+        m = min(m, cm[u])
+    return m
+
+
+@kernel
+def _tables_min(f, u0, u1, v0, v1):
+    """The least depth of a strip from the min tables: two lookups per column or per row of it."""
+    if u1 - u0 <= v1 - v0:
+        return _columns_min(f.by_v, u0, u1, v0, v1)
+    return _rows_min(f.by_u, u0, u1, v0, v1)
 
 
 @kernel
@@ -827,8 +907,7 @@ def _rows_min(by_u, u0, u1, v0, v1):
 def _grow_into(f, u, v, req, rows, i):
     """Grow the rectangle around seed (u, v) (whose depth is at least req) side by side while its pixels
     are at least req deep; write it into rows[i]: u0, u1, v0, v1, least depth, inward unit normals."""
-    h, w = f.depth.shape
-    by_v, by_u = f.by_v, f.by_u
+    h, w = f.by_v.shape[1], f.by_v.shape[2]
     u0, u1, v0, v1 = u, u, v, v
     steps = f.steps
     for side in range(4):
@@ -842,16 +921,16 @@ def _grow_into(f, u, v, req, rows, i):
                 continue
             if side == 0:
                 m = min(s, u0)
-                free = m > 0 and _columns_min(by_v, u0 - m, u0 - 1, v0, v1) >= req
+                free = m > 0 and _strip_at_least(f, u0 - m, u0 - 1, v0, v1, req)
             elif side == 1:
                 m = min(s, w - 1 - u1)
-                free = m > 0 and _columns_min(by_v, u1 + 1, u1 + m, v0, v1) >= req
+                free = m > 0 and _strip_at_least(f, u1 + 1, u1 + m, v0, v1, req)
             elif side == 2:
                 m = min(s, v0)
-                free = m > 0 and _rows_min(by_u, u0, u1, v0 - m, v0 - 1) >= req
+                free = m > 0 and _strip_at_least(f, u0, u1, v0 - m, v0 - 1, req)
             else:
                 m = min(s, h - 1 - v1)
-                free = m > 0 and _rows_min(by_u, u0, u1, v1 + 1, v1 + m) >= req
+                free = m > 0 and _strip_at_least(f, u0, u1, v1 + 1, v1 + m, req)
             if m == 0:
                 steps[side] = 0
             elif free:
@@ -871,7 +950,7 @@ def _grow_into(f, u, v, req, rows, i):
     a_l, a_r = (u0 - 0.5 - cx) / fx, (u1 + 0.5 - cx) / fx
     b_t, b_b = (v0 - 0.5 - cy) / fy, (v1 + 0.5 - cy) / fy
     rows[i, 0], rows[i, 1], rows[i, 2], rows[i, 3] = u0, u1, v0, v1
-    rows[i, 4] = _rows_min(by_u, u0, u1, v0, v1)
+    rows[i, 4] = _strip_min(f, u0, u1, v0, v1)
     normals = ((1.0, 0.0, -a_l), (-1.0, 0.0, a_r), (0.0, 1.0, -b_t), (0.0, -1.0, b_b))
     for face in range(4):
         nx, ny, nz = normals[face]

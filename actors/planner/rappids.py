@@ -308,6 +308,19 @@ def open_beyond(
     return d
 
 
+def _kernel_args(prims: Primitives, world_from_camera: np.ndarray, cfg: PlannerConfig):
+    """The arrays and numbers the candidate kernels take after the frame (see `_passes`)."""
+    return (
+        np.ascontiguousarray(prims.coeffs, dtype=float),
+        np.ascontiguousarray(prims.duration_s, dtype=float),
+        np.ascontiguousarray(world_from_camera[:3, :3], dtype=float),
+        np.ascontiguousarray(world_from_camera[:3, 3], dtype=float),
+        cfg.limits.as_array(),
+        float(cfg.max_speed_mps),
+        float(cfg.start_free_radius_m),
+    )
+
+
 def first_passing(
     prims: Primitives,
     order,
@@ -318,20 +331,13 @@ def first_passing(
 ) -> int:
     """Index (into prims) of the first candidate in `order` that passes the input, the speed and then the
     collision check (each only if the one before passed), or -1."""
-    coeffs = np.ascontiguousarray(prims.coeffs, dtype=float)
-    durations = np.ascontiguousarray(prims.duration_s, dtype=float)
+    args = _kernel_args(prims, world_from_camera, cfg)
     order = np.ascontiguousarray(order, dtype=np.int64)
-    rot = np.ascontiguousarray(world_from_camera[:3, :3], dtype=float)
-    origin = np.ascontiguousarray(world_from_camera[:3, 3], dtype=float)
-    limits = cfg.limits.as_array()
     counts = np.zeros(2, np.int64)
-    cc, ws = np.empty((3, coeffs.shape[2])), np.empty(WORKSPACE)
+    cc, ws = np.empty((3, prims.coeffs.shape[2])), np.empty(WORKSPACE)
     frame, start = pyramids.frame(), 0
     while True:
-        chosen, start = _first_passing(
-            frame, coeffs, durations, order, start, rot, origin, limits, cfg.max_speed_mps,
-            cfg.start_free_radius_m, counts, cc, ws,
-        )  # fmt: skip
+        chosen, start = _first_passing(frame, order, start, *args, counts, cc, ws)
         if chosen != NEED_ROOM:
             break
         frame = pyramids.make_room()
@@ -341,26 +347,34 @@ def first_passing(
 
 
 @kernel
+def _passes(frame, i, coeffs, durations, rot, origin, limits, max_speed, free_m, counts, cc, ws):
+    """Whether candidate i passes the input, the speed and then the collision check (each only if the
+    one before passed). counts: input checks, collision checks; cc (3, D) and ws (polyroots.WORKSPACE)
+    scratch."""
+    c, t = coeffs[i], durations[i]
+    counts[0] += 1
+    if not input_ok(c, t, limits, ws, 0) or not speed_ok(c, t, max_speed, ws, 0):
+        return False
+    counts[1] += 1
+    to_camera(c, rot, origin, cc)
+    if blocked_at(frame, cc, 0.0, t, PRECHECK_SAMPLES, free_m):
+        return False
+    return trajectory_free(frame, cc, exit_time(c, t, free_m, ws, 0), t, ws, 0)
+
+
+@kernel
 def _first_passing(
-    frame, coeffs, durations, order, start, rot, origin, limits, max_speed, free_m, counts, cc, ws
+    frame, order, start, coeffs, durations, rot, origin, limits, max_speed, free_m, counts, cc, ws
 ):
     """The candidate loop of `first_passing` from order[start]: (chosen or -1, where it stopped), or
-    (NEED_ROOM, where to go on) when the pyramid set must grow first. counts: input checks, collision
-    checks; cc (3, D) and ws (polyroots.WORKSPACE) scratch."""
+    (NEED_ROOM, where to go on) when the pyramid set must grow first."""
     for n in range(start, len(order)):
         if not has_room(frame):
             return NEED_ROOM, n
-        i = order[n]
-        c, t = coeffs[i], durations[i]
-        counts[0] += 1
-        if not input_ok(c, t, limits, ws, 0) or not speed_ok(c, t, max_speed, ws, 0):
-            continue
-        counts[1] += 1
-        to_camera(c, rot, origin, cc)
-        if blocked_at(frame, cc, 0.0, t, PRECHECK_SAMPLES, free_m):
-            continue
-        if trajectory_free(frame, cc, exit_time(c, t, free_m, ws, 0), t, ws, 0):
-            return i, n + 1
+        if _passes(
+            frame, order[n], coeffs, durations, rot, origin, limits, max_speed, free_m, counts, cc, ws
+        ):
+            return order[n], n + 1
     return -1, len(order)
 
 
@@ -373,22 +387,91 @@ def select(
     stats: PlanStats,
     budget_left: Callable[[], bool] | None = None,
 ) -> int:
-    """Index of the cheapest candidate that passes every check, or -1; chunks in order of cost."""
-    order = np.argsort(costs, kind="stable")
-    checked, start, chunk_n = 0, 0, cfg.check_chunk
-    while start < len(order):
-        if cfg.max_checks_per_frame is not None and checked >= cfg.max_checks_per_frame:
-            break
+    """Index of the cheapest candidate that passes every check, or -1 (ties in cost: the lower index).
+
+    The candidates are taken in order of cost from a heap, inside one kernel call per frame (and one
+    more each time the pyramid set must make room). With a budget clock the walk comes back between
+    growing chunks (`check_chunk`, doubling: the cheap ones failed, look further in bigger batches) for
+    the budget to be asked; `max_checks_per_frame` caps the candidates taken."""
+    n = len(costs)
+    args = _kernel_args(prims, world_from_camera, cfg)
+    heap = np.arange(n, dtype=np.int64)
+    walk = np.zeros(2, np.int64)  # candidates left in the heap (once built), candidates taken
+    counts = np.zeros(2, np.int64)
+    cc, ws = np.empty((3, prims.coeffs.shape[2])), np.empty(WORKSPACE)
+    limit = n if cfg.max_checks_per_frame is None else min(n, cfg.max_checks_per_frame)
+    costs = np.ascontiguousarray(costs, dtype=float)
+    _heapify(costs, heap, walk)
+    frame, chunk_n, chosen = pyramids.frame(), cfg.check_chunk, -1
+    while walk[1] < limit:
         if budget_left is not None and not budget_left():
             break
-        chunk = order[start : start + chunk_n]
-        if cfg.max_checks_per_frame is not None:
-            chunk = chunk[: cfg.max_checks_per_frame - checked]
-        checked += len(chunk)
-        start += len(chunk)
-        chunk_n *= 2  # the cheap ones failed: look further down the order in bigger batches
-        i = first_passing(prims, chunk, pyramids, world_from_camera, cfg, stats)
-        if i >= 0:
+        stop = limit if budget_left is None else min(limit, int(walk[1]) + chunk_n)
+        chunk_n *= 2
+        while True:
+            chosen = _cheapest_passing(frame, costs, heap, walk, stop, *args, counts, cc, ws)
+            if chosen != NEED_ROOM:
+                break
+            frame = pyramids.make_room()
+        if chosen >= 0:
+            break
+    stats.input_checks += int(counts[0])
+    stats.collision_checks += int(counts[1])
+    return int(chosen)
+
+
+@kernel
+def _before(costs, a, b):
+    """Whether candidate a comes before b: cheaper, or as cheap and a lower index (NaN last), as a
+    stable argsort orders them."""
+    ca, cb = costs[a], costs[b]
+    if ca < cb:
+        return True
+    if ca > cb:
+        return False
+    if ca == cb or (ca != ca and cb != cb):
+        return a < b
+    return cb != cb  # one of them is NaN: the other comes first
+
+
+@kernel
+def _sift_down(costs, heap, k, size):
+    while True:
+        first, left = k, 2 * k + 1
+        if left < size and _before(costs, heap[left], heap[first]):
+            first = left
+        if left + 1 < size and _before(costs, heap[left + 1], heap[first]):
+            first = left + 1
+        if first == k:
+            return
+        heap[k], heap[first] = heap[first], heap[k]
+        k = first
+
+
+@kernel
+def _heapify(costs, heap, walk):
+    """heap (candidate indices) into a binary min-heap by `_before`; walk[0] its size."""
+    size = len(heap)
+    for k in range(size // 2 - 1, -1, -1):
+        _sift_down(costs, heap, k, size)
+    walk[0] = size
+
+
+@kernel
+def _cheapest_passing(
+    frame, costs, heap, walk, stop, coeffs, durations, rot, origin, limits, max_speed, free_m, counts, cc, ws
+):
+    """`select`'s walk: candidates off the heap, cheapest first, until one passes (returned) or `stop`
+    have been taken (-1); NEED_ROOM (before taking one) when the pyramid set must grow first."""
+    while walk[1] < stop and walk[0] > 0:
+        if not has_room(frame):
+            return NEED_ROOM
+        i = heap[0]
+        walk[0] -= 1
+        heap[0], heap[walk[0]] = heap[walk[0]], i  # the taken ones collect at the end, in reverse order
+        _sift_down(costs, heap, 0, walk[0])
+        walk[1] += 1
+        if _passes(frame, i, coeffs, durations, rot, origin, limits, max_speed, free_m, counts, cc, ws):
             return i
     return -1
 
