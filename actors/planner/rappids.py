@@ -396,12 +396,11 @@ def select(
     n = len(costs)
     args = _kernel_args(prims, world_from_camera, cfg)
     heap = np.arange(n, dtype=np.int64)
-    walk = np.zeros(2, np.int64)  # candidates left in the heap (once built), candidates taken
+    walk = np.array([-1, 0], np.int64)  # candidates left in the heap (-1: to be built), candidates taken
     counts = np.zeros(2, np.int64)
     cc, ws = np.empty((3, prims.coeffs.shape[2])), np.empty(WORKSPACE)
     limit = n if cfg.max_checks_per_frame is None else min(n, cfg.max_checks_per_frame)
     costs = np.ascontiguousarray(costs, dtype=float)
-    _heapify(costs, heap, walk)
     frame, chunk_n, chosen = pyramids.frame(), cfg.check_chunk, -1
     while walk[1] < limit:
         if budget_left is not None and not budget_left():
@@ -463,6 +462,8 @@ def _cheapest_passing(
 ):
     """`select`'s walk: candidates off the heap, cheapest first, until one passes (returned) or `stop`
     have been taken (-1); NEED_ROOM (before taking one) when the pyramid set must grow first."""
+    if walk[0] < 0:
+        _heapify(costs, heap, walk)
     while walk[1] < stop and walk[0] > 0:
         if not has_room(frame):
             return NEED_ROOM
