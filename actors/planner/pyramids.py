@@ -66,10 +66,7 @@ class Pyramid:
 Frame = namedtuple(
     "Frame",
     [
-        "by_v",  # by_v[0]: the depth image, invalid pixels replaced; the rest, sparse tables of column
-        # minima, built once direct scans of by_v[0] have cost as much (see _strip_min)
-        "by_u",  # ... and of row minima
-        "colmin",  # scratch (W,) for a direct scan's column minima
+        "by_v",  # sparse tables of column minima of the depth image (see _min_tables)
         "pyr",  # (capacity, 17): u0, u1, v0, v1, base depth, the four inward normals (4 x 3)
         "keys",  # open-addressing hash of cache keys (-1 empty) ...
         "vals",  # ... to pyramid indices (-1: none could be grown there)
@@ -77,7 +74,7 @@ Frame = namedtuple(
         "camera",  # fx, fy, cx, cy, width, height
         "fparams",  # radius, near depth, deepest pixel, the two levels' depth bins
         "iparams",  # the two levels' block sizes, initial growth step, near samples, bins, key span,
-        # the most pieces a trajectory may be cut into, and the pixels to scan before building tables
+        # and the most pieces a trajectory may be cut into
         "g_origin",  # the near-field grid (nearfield.build_grid)
         "g_cell",
         "g_dims",
@@ -86,9 +83,8 @@ Frame = namedtuple(
         "steps",  # scratch for the growth: each side's step
     ],
 )
-# meta: pyramids, growth attempts, lookups, piece-pyramid tests, cache entries, pixels scanned
-# directly, whether the min tables are built
-_MCOUNT, _MGROW, _MLOOKUPS, _MTESTS, _MENTRIES, _MSCANNED, _MTABLES = 0, 1, 2, 3, 4, 5, 6
+# meta: pyramids, growth attempts, lookups, piece-pyramid tests, cache entries
+_MCOUNT, _MGROW, _MLOOKUPS, _MTESTS, _MENTRIES = 0, 1, 2, 3, 4
 PRECHECK_SAMPLES = 8  # times at which `blocked_at` looks for a ball no pyramid could hold
 NEED_ROOM = -2  # a kernel stopped before a trajectory that might not fit; make room and call again
 _MARGIN_M = 1e-9  # how far inside a pyramid a ball must be to be held (see _holds)
@@ -122,7 +118,7 @@ class PyramidSet:
         # the prepared depth image and its min tables live in buffers reused across frames (see _Buffers)
         buffers = _BUFFERS.take(depth.shape)
         weakref.finalize(self, _BUFFERS.give, depth.shape, buffers)
-        by_v, by_u, self._points, row, colmin = buffers
+        by_v, self._points, row = buffers
         # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free; a negative
         # depth is no different)
         invalid = max(float(invalid_depth_m), 0.0) + 0.0
@@ -144,31 +140,16 @@ class PyramidSet:
         levels = ((4 * self.block_px, 2 * self.depth_bin_m), (self.block_px, self.depth_bin_m))
         bins = int(deepest // self.depth_bin_m) + 1  # beyond: deeper than any pixel, nothing grows
         span = max(bins, int(deepest * 100) + 2)
-        h, w = depth.shape
-        # direct scans until they have read as many pixels as the tables take to fill: at most twice
-        # the cheaper of the two on any frame
-        scan_budget = (by_v.shape[0] + by_u.shape[0]) * h * w
         self._frame = Frame(
             by_v=by_v,
-            by_u=by_u,
-            colmin=colmin,
             pyr=np.empty((256, 17)),
             keys=np.full(1024, -1, np.int64),
             vals=np.empty(1024, np.int64),
-            meta=np.zeros(7, np.int64),
+            meta=np.zeros(5, np.int64),
             camera=np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], float),
             fparams=np.array([self.radius_m, self.near_depth_m, deepest, levels[0][1], levels[1][1]]),
             iparams=np.array(
-                [
-                    levels[0][0],
-                    levels[1][0],
-                    int(initial_step_px),
-                    self.near_samples,
-                    bins,
-                    span,
-                    max_pieces,
-                    scan_budget,
-                ]
+                [levels[0][0], levels[1][0], int(initial_step_px), self.near_samples, bins, span, max_pieces]
             ),
             g_origin=np.zeros(3),
             g_cell=1.0,
@@ -288,7 +269,7 @@ class PyramidSet:
 
 class _Buffers:
     """The large arrays of a frame's pyramid set (the prepared depth image with its min tables, and room
-    for its near points, 1.6 MB at 160 x 120), kept per image shape and handed to the next frame's set:
+    for its near points, 1 MB at 160 x 120), kept per image shape and handed to the next frame's set:
     allocated afresh each frame they cost more in page faults than the tables take to fill. A set gives
     its buffers back when it is collected; a few sets alive at once get buffers of their own."""
 
@@ -297,14 +278,13 @@ class _Buffers:
         self.free: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
 
     def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
-        """(by_v, by_u, points (H W, 3), a row's scratch (W,) in float64 and in float32)."""
+        """(by_v, points (H W, 3), a row's scratch (W,))."""
         free = self.free.get(shape)
         if free:
             return free.pop()
         h, w = shape
         by_v = np.empty((_table_levels(h), h, w), np.float32)
-        by_u = np.empty((_table_levels(w), h, w), np.float32)
-        return by_v, by_u, np.empty((h * w, 3)), np.empty(w), np.empty(w, np.float32)
+        return by_v, np.empty((h * w, 3)), np.empty(w)
 
     def give(self, shape: tuple[int, int], buffers) -> None:
         free = self.free.setdefault(shape, [])
@@ -365,9 +345,10 @@ def start_exit_time(coeffs: np.ndarray, duration_s: np.ndarray, radius_m: float)
 
 @kernel
 def _prepare(depth, invalid_depth_m, by_v, row):
-    """Into by_v[0]: the depth image, non-finite and non-positive pixels replaced (invalid_depth_m >= 0),
-    as float32 rounded towards the camera (exact for a sensor's float32 depth, and never deeper than the
-    image otherwise). Returns the deepest. row (W,) is scratch. (Elementwise loops: they vectorise.)"""
+    """The min tables (`_min_tables`) of the depth image, non-finite and non-positive pixels replaced
+    (invalid_depth_m >= 0), as float32 rounded towards the camera (exact for a sensor's float32 depth,
+    and never deeper than the image otherwise). Returns the deepest. row (W,) is scratch. (Elementwise
+    loops: they vectorise.)"""
     h, w = depth.shape
     for u in range(w):
         row[u] = 0.0
@@ -384,6 +365,7 @@ def _prepare(depth, invalid_depth_m, by_v, row):
             d = depth[v, u]
             d = d if (d > 0) & (d < np.inf) else invalid_depth_m
             bits[v, u] -= np.int32(by_v[0, v, u] > d)
+    _min_tables(by_v)
     deepest = 0.0
     for u in range(w):
         deepest = max(deepest, row[u])
@@ -791,30 +773,20 @@ def _table_levels(n: int) -> int:
 
 
 @kernel
-def _min_tables(by_v, by_u):
-    """by_v, by_u from the depth image in by_v[0] (`_prepare`): 1-D sparse tables of the depth image,
-    down the columns (by_v[a, v, u] is the least depth of rows v .. v + 2^a - 1 in column u) and along
-    the rows (by_u[b, v, u], columns u .. u + 2^b - 1), so that the least depth of a strip is two lookups
-    per column (or row) of it. The tables are float32 (half the memory to fill and to read), each depth
-    rounded towards the camera: exact for a sensor's float32 depth, and never deeper than the image
-    otherwise. Each level is one elementwise pass over the flat image (along the rows, the last 2^b - 1
-    entries of a row mix in the next row; no strip reads them)."""
+def _min_tables(by_v):
+    """Levels 1 on of by_v from the depth image in by_v[0]: a 1-D sparse table down the columns (by_v[a,
+    v, u] is the least depth of rows v .. v + 2^a - 1 in column u), so that the least depth of a strip
+    is two lookups per column of it, along rows of the table (contiguous: the strip tests vectorise).
+    The tables are float32 (half the memory to fill and to read), each depth rounded towards the camera:
+    exact for a sensor's float32 depth, and never deeper than the image otherwise. Each level is one
+    elementwise pass over the flat image."""
     levels, h, w = by_v.shape
     n = h * w
     flat = by_v.reshape(levels * n)
-    flat_u = by_u.reshape(by_u.shape[0] * n)
-    for i in range(n):
-        flat_u[i] = flat[i]
     for a in range(1, levels):
         src, m = (a - 1) * n, (h - (1 << a) + 1) * w
         shift = (1 << (a - 1)) * w
         _min_of(flat[src : src + m], flat[src + shift : src + shift + m], flat[a * n : a * n + m])
-    levels = by_u.shape[0]
-    flat = by_u.reshape(levels * n)
-    for b in range(1, levels):
-        src, shift = (b - 1) * n, 1 << (b - 1)
-        m = n - shift
-        _min_of(flat[src : src + m], flat[src + shift : src + shift + m], flat[b * n : b * n + m])
 
 
 @kernel
@@ -827,80 +799,29 @@ def _min_of(a, b, out):
 
 
 @kernel
-def _tables_ready(f, pixels):
-    """Whether the min tables are there to answer a strip of `pixels`; if not, the strip is counted as
-    scanned directly, and the tables are built once the scans have read `iparams[7]` pixels."""
-    if f.meta[_MTABLES] == 0 and f.meta[_MSCANNED] >= f.iparams[7]:
-        _min_tables(f.by_v, f.by_u)
-        f.meta[_MTABLES] = 1
-    if f.meta[_MTABLES] == 1:
-        return True
-    f.meta[_MSCANNED] += pixels
-    return False
-
-
-@kernel
-def _strip_at_least(f, u0, u1, v0, v1, req):
-    """Whether every pixel of [u0, u1] x [v0, v1] is at least req deep (as its float32 in by_v[0])."""
-    if _tables_ready(f, (u1 - u0 + 1) * (v1 - v0 + 1)):
-        return _tables_min(f, u0, u1, v0, v1) >= req
-    # compared in float32 (twice the lanes): x >= req exactly when x >= the least float32 >= req
-    req32 = np.float32(req)
-    if req32 < req:
-        req32 = np.nextafter(req32, np.float32(np.inf))
-    for v in range(v0, v1 + 1):
-        nearer = 0
-        for u in range(u0, u1 + 1):
-            nearer += f.by_v[0, v, u] < req32
-        if nearer:
-            return False
-    return True
-
-
-@kernel
 def _strip_min(f, u0, u1, v0, v1):
-    """The least depth of [u0, u1] x [v0, v1] (as float32 in by_v[0])."""
-    if _tables_ready(f, (u1 - u0 + 1) * (v1 - v0 + 1)):
-        return _tables_min(f, u0, u1, v0, v1)
-    cm = f.colmin
-    for u in range(u0, u1 + 1):
-        cm[u] = f.by_v[0, v0, u]
-    for v in range(v0 + 1, v1 + 1):
-        for u in range(u0, u1 + 1):
-            x = f.by_v[0, v, u]
-            cm[u] = x if x < cm[u] else cm[u]
-    m = np.inf
-    for u in range(u0, u1 + 1):
-        m = min(m, cm[u])
-    return m
-
-
-@kernel
-def _tables_min(f, u0, u1, v0, v1):
-    """The least depth of a strip from the min tables: two lookups per column or per row of it."""
-    if u1 - u0 <= v1 - v0:
-        return _columns_min(f.by_v, u0, u1, v0, v1)
-    return _rows_min(f.by_u, u0, u1, v0, v1)
-
-
-@kernel
-def _columns_min(by_v, u0, u1, v0, v1):
+    """The least depth of the strip [u0, u1] x [v0, v1]."""
     a = _log2(v1 - v0 + 1)
     va = v1 - (1 << a) + 1
     m = np.inf
     for u in range(u0, u1 + 1):
-        m = min(m, by_v[a, v0, u], by_v[a, va, u])
+        m = min(m, f.by_v[a, v0, u], f.by_v[a, va, u])
     return m
 
 
 @kernel
-def _rows_min(by_u, u0, u1, v0, v1):
-    b = _log2(u1 - u0 + 1)
-    ub = u1 - (1 << b) + 1
-    m = np.inf
-    for v in range(v0, v1 + 1):
-        m = min(m, by_u[b, v, u0], by_u[b, v, ub])
-    return m
+def _strip_at_least(f, u0, u1, v0, v1, req):
+    """Whether every pixel of the strip [u0, u1] x [v0, v1] is at least req deep. Compared in float32
+    (twice the lanes): x >= req exactly when x >= the least float32 >= req."""
+    req32 = np.float32(req)
+    if req32 < req:
+        req32 = np.nextafter(req32, np.float32(np.inf))
+    a = _log2(v1 - v0 + 1)
+    va = v1 - (1 << a) + 1
+    nearer = 0
+    for u in range(u0, u1 + 1):
+        nearer += (f.by_v[a, v0, u] < req32) | (f.by_v[a, va, u] < req32)
+    return nearer == 0
 
 
 @kernel
