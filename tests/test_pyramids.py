@@ -429,3 +429,41 @@ def test_one_trajectory_at_a_time_on_one_set_gives_the_batch_verdicts():
     pts = np.array([[0.0, 0.0, 1.0], [0.2, -0.1, 2.0]])
     fresh = [bench._pyramids(depth, k, cfg).lookup_many(p[None])[0] >= 0 for p in pts]  # ids are per set
     assert list(bench._pyramids(depth, k, cfg).lookup_many(pts) >= 0) == fresh
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_footprint_refusal_never_refuses_what_the_pyramids_hold(seed):
+    """`blocked_at` (a ball whose image footprint sees something nearer) refuses a trajectory without
+    growing pyramids; it must only ever refuse ones the full pyramid check finds not free, both for a
+    given start time and past the start's free radius (as the planner's candidate loop asks it). And a
+    point `_may_fit` turns away is held by none of the pyramids grown."""
+    from actors.planner.polyroots import WORKSPACE
+    from actors.planner.pyramids import PRECHECK_SAMPLES, _may_fit, blocked_at, has_room, trajectory_free
+
+    rng = np.random.default_rng(seed)
+    scene = orchard_scene(length_m=12.0, poles=[(2.5, 0.2), (4.0, -0.4)], seed=seed)
+    depth = scene.render(WORLD_FROM_CAMERA, K)
+    prims = _trajectories(rng, 400)
+    cc = world_to_camera(prims.coeffs, WORLD_FROM_CAMERA)
+    t0 = start_exit_time(prims.coeffs, prims.duration_s, START_FREE)
+    pyr = PyramidSet(depth, K, R, invalid_depth_m=4.0, near_depth_m=NEAR)
+    ws = np.empty(WORKSPACE)
+    refused = 0
+    for i in range(len(prims)):
+        f = pyr.frame() if has_room(pyr.frame()) else pyr.make_room()
+        free = trajectory_free(f, cc[i], t0[i], prims.duration_s[i], ws, 0)
+        given_start = blocked_at(f, cc[i], t0[i], prims.duration_s[i], PRECHECK_SAMPLES, -1.0)
+        past_radius = blocked_at(f, cc[i], 0.0, prims.duration_s[i], PRECHECK_SAMPLES, START_FREE)
+        assert not (free and (given_start or past_radius)), i
+        refused += given_start
+    assert 0.1 * len(prims) < refused  # it does refuse (most of these are blocked)
+    z = rng.uniform(1.0, 4.0, 3000)
+    u, v = rng.uniform(-10, K.width + 10, 3000), rng.uniform(-10, K.height + 10, 3000)
+    points = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=1)
+    pyr.lookup_many(points)  # grows more pyramids
+    f = pyr.frame()
+    turned_away = np.array([not _may_fit(f, *p) for p in points])
+    held = np.zeros(len(points), bool)
+    for p in pyr.pyramids:
+        held |= p.contains(points, R)
+    assert turned_away.any() and not (turned_away & held).any()

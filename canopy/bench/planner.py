@@ -1,12 +1,13 @@
 """`canopy bench planner`: the planner's selection beside its reference loop, on analytic depth frames.
 
-On each frame the selection (`rappids.select`: candidates in order of cost, checked in growing batches by
-the compiled kernels) and the reference loop (`actors/planner/naive.py`: one candidate at a time in
-sampled order) choose from the same candidates, and must choose the same; batched collision checks are
-timed against one at a time, and must agree too; last, the whole planner from depth frame to trajectory.
+On each frame the selection (`rappids.select`: candidates in order of cost, walked in one compiled call)
+and the reference loop (`actors/planner/naive.py`: one candidate at a time in sampled order) choose from
+the same candidates, and must choose the same; batched collision checks are timed against one at a
+time, and must agree too; last, the whole planner from depth frame to trajectory.
 
-A collision check is one candidate trajectory tested against the frame's pyramids (RAPPIDS' unit); the
-rate is per second of selection wall time, which includes building the frame's pyramid set and growing
+A collision check is one candidate trajectory tested against the frame's pyramids (RAPPIDS' unit; one
+refused because no pyramid could hold its ball, `pyramids.blocked_at`, counts as one too); the rate is
+per second of selection wall time, which includes building the frame's pyramid set and growing
 its pyramids. The same span's process CPU time is reported beside it: on a shared machine the wall
 clock also counts other processes' turns. The kernels are built (loaded from numba's disk cache, or
 compiled) before anything is timed, and that time is reported too.
