@@ -24,9 +24,12 @@ Depth images are taken as rectified pinhole images (a RealSense depth stream is)
 compared at float32 precision, rounded towards the camera (exact for a sensor's float32 depth).
 
 The checks are compiled (numba, nopython): one trajectory at a time with early exits, pyramids grown
-on demand inside the check. The frame's pyramids, their cache and the near-field grid are plain arrays
-(`Frame`) that the kernels fill in place; `PyramidSet` owns them, makes room between kernel calls, and
-is what the rest of the planner uses.
+on demand inside the check. Before any pyramid is grown, a trajectory is refused if at one of a few
+times in the checked stretch its ball's image footprint sees something nearer than the ball's far side
+(`blocked_at`): no pyramid could hold it there, so the verdict is the same, only found without growing.
+The frame's pyramids, their cache and the near-field grid are plain arrays (`Frame`) that the kernels
+fill in place; `PyramidSet` owns them, makes room between kernel calls, and is what the rest of the
+planner uses.
 """
 
 from __future__ import annotations

@@ -7,8 +7,8 @@ global path per second plus a penalty for leaving the planned height (and two sm
 squared jerk, and a penalty for goals with little free view behind them, so that the planner steers
 round a pole early instead of stopping in front of it). A candidate is input- and speed-checked only if
 it beats the best cost so far, and collision-checked against the frame's pyramids only if that passes.
-Here every candidate's primitive and cost are computed at once, the candidates are visited in order of
-cost, and the checks run on growing chunks of that order: the same rule with the fewest checks.
+Here every candidate's primitive and cost are computed at once, and one compiled walk visits the
+candidates in order of cost until one passes: the same rule with the fewest checks.
 `actors/planner/naive.py` is the one-candidate-at-a-time loop that must choose the same.
 
 With nothing new, the previous trajectory (checked when chosen; the world is taken as static) is
