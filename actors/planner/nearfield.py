@@ -12,52 +12,58 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
-from actors.planner.jit import allocating, kernel
+from actors.planner.jit import kernel
 
 _MAX_CELLS_PER_AXIS = 64
 
 
-@allocating
-def build_grid(points, cell_m):
-    """(origin (3,), cell size, cells per axis (3,), start (cells + 1,), points sorted by cell (N, 3)):
-    the points of cell i are sorted[start[i]:start[i + 1]], cells numbered x fastest."""
-    n = len(points)
-    origin = np.zeros(3)
-    dims = np.ones(3, np.int64)
+# the most cells a grid has: start arrays of this length hold any grid
+MAX_CELLS = _MAX_CELLS_PER_AXIS**3
+
+
+@kernel
+def build_grid(points, n, cell_m, origin, dims, start, which, out):
+    """The grid of points[:n] (N, 3): into origin (3,), dims (3,) (cells per axis), start (at least
+    cells + 2; the points of cell i are out[start[i]:start[i + 1]], cells numbered x fastest) and out (the
+    points sorted by cell; at least n rows), with which (n,) as scratch. Returns (cell size, cells)."""
+    for a in range(3):
+        origin[a] = 0.0
+        dims[a] = 1
     if n == 0:
-        return origin, cell_m, dims, np.zeros(2, np.int64), np.zeros((0, 3))
-    lo = points[0].copy()
-    hi = points[0].copy()
+        start[0], start[1] = 0, 0
+        return cell_m, 1
+    lo0, lo1, lo2 = points[0, 0], points[0, 1], points[0, 2]
+    hi0, hi1, hi2 = lo0, lo1, lo2
     for i in range(n):
-        for a in range(3):
-            lo[a] = min(lo[a], points[i, a])
-            hi[a] = max(hi[a], points[i, a])
+        lo0, hi0 = min(lo0, points[i, 0]), max(hi0, points[i, 0])
+        lo1, hi1 = min(lo1, points[i, 1]), max(hi1, points[i, 1])
+        lo2, hi2 = min(lo2, points[i, 2]), max(hi2, points[i, 2])
     cell = cell_m
-    for a in range(3):
-        cell = max(cell, (hi[a] - lo[a]) / (_MAX_CELLS_PER_AXIS - 1))
-    for a in range(3):
-        origin[a] = lo[a]
-        dims[a] = int((hi[a] - lo[a]) / cell) + 1
+    cell = max(cell, (hi0 - lo0) / (_MAX_CELLS_PER_AXIS - 1))
+    cell = max(cell, (hi1 - lo1) / (_MAX_CELLS_PER_AXIS - 1))
+    cell = max(cell, (hi2 - lo2) / (_MAX_CELLS_PER_AXIS - 1))
+    origin[0], origin[1], origin[2] = lo0, lo1, lo2
+    dims[0], dims[1], dims[2] = (
+        int((hi0 - lo0) / cell) + 1,
+        int((hi1 - lo1) / cell) + 1,
+        int((hi2 - lo2) / cell) + 1,
+    )
     ncell = dims[0] * dims[1] * dims[2]
-    which = np.empty(n, np.int64)
-    start = np.zeros(ncell + 1, np.int64)
+    for c in range(ncell + 2):
+        start[c] = 0
     for i in range(n):
-        ix = min(int((points[i, 0] - lo[0]) / cell), dims[0] - 1)
-        iy = min(int((points[i, 1] - lo[1]) / cell), dims[1] - 1)
-        iz = min(int((points[i, 2] - lo[2]) / cell), dims[2] - 1)
+        ix = min(int((points[i, 0] - lo0) / cell), dims[0] - 1)
+        iy = min(int((points[i, 1] - lo1) / cell), dims[1] - 1)
+        iz = min(int((points[i, 2] - lo2) / cell), dims[2] - 1)
         which[i] = ix + dims[0] * (iy + dims[1] * iz)
+        start[which[i] + 2] += 1
+    for c in range(ncell):  # start[c + 1]: where cell c begins ...
+        start[c + 2] += start[c + 1]
+    for i in range(n):  # ... and, once its points are placed, where it ends
+        j = start[which[i] + 1]
         start[which[i] + 1] += 1
-    for c in range(ncell):
-        start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    out = np.empty((n, 3))
-    for i in range(n):
-        j = fill[which[i]]
-        fill[which[i]] += 1
-        out[j] = points[i]
-    return origin, cell, dims, start, out
+        out[j, 0], out[j, 1], out[j, 2] = points[i, 0], points[i, 1], points[i, 2]
+    return cell, ncell
 
 
 @kernel

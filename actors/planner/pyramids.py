@@ -42,7 +42,7 @@ import numpy as np
 
 from actors.messages import CameraIntrinsics
 from actors.planner.jit import kernel
-from actors.planner.nearfield import build_grid, stretch_free
+from actors.planner.nearfield import MAX_CELLS, build_grid, stretch_free
 from actors.planner.polyroots import WORKSPACE, horner, roots_on, to_unit, unit_nonneg
 
 
@@ -118,19 +118,26 @@ class PyramidSet:
                 f"depth_m: expected shape ({intrinsics.height}, {intrinsics.width}) from the intrinsics, "
                 f"got {depth.shape}"
             )
-        # the prepared depth image and its min tables live in buffers reused across frames (see _Buffers)
+        # the prepared depth image, its min tables and the near-field grid live in buffers reused across
+        # frames (see _Buffers)
         buffers = _BUFFERS.take(depth.shape)
         weakref.finalize(self, _BUFFERS.give, depth.shape, buffers)
-        by_v, self._points, row = buffers
+        by_v, row, points, which, start, sorted_pts, origin, dims = buffers
+        extra = np.zeros((0, 3)) if remembered_points_c is None else np.asarray(remembered_points_c, float)
+        extra = np.ascontiguousarray(extra.reshape(-1, 3))
+        if len(extra):  # the remembered points too: room of this set's own
+            n = len(points) + len(extra)
+            points, which, sorted_pts = np.empty((n, 3)), np.empty(n, np.int64), np.empty((n, 3))
         # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free; a negative
         # depth is no different)
         invalid = max(float(invalid_depth_m), 0.0) + 0.0
-        depth = np.ascontiguousarray(depth)
-        deepest = _prepare(depth, invalid, by_v, row)
-        # the near surface points, for the near-field grid (built when first needed)
+        # the near surface points (seen, then remembered) are gridded for the near-field checks
         reach = float(near_depth_m) + float(radius_m) + 0.2
         k = intrinsics
-        self._near = _backproject_into(depth, invalid, k.fx, k.fy, k.cx, k.cy, reach, self._points)
+        deepest, n_pts, cell, cells = _prepare(
+            np.ascontiguousarray(depth), invalid, by_v, row, k.fx, k.fy, k.cx, k.cy, reach, extra,
+            float(radius_m), points, which, start, sorted_pts, origin, dims,
+        )  # fmt: skip
         self.k = intrinsics
         self.radius_m = float(radius_m)
         self.block_px = int(block_px)
@@ -138,7 +145,6 @@ class PyramidSet:
         self.near_depth_m = float(near_depth_m)
         self.near_samples = int(near_samples)
         self.max_pieces = int(max_pieces)
-        self.remembered = None if remembered_points_c is None else np.asarray(remembered_points_c, float)
         # coarse to fine: a shared pyramid for a block of pixels and a depth bin, in two sizes
         levels = ((4 * self.block_px, 2 * self.depth_bin_m), (self.block_px, self.depth_bin_m))
         bins = int(deepest // self.depth_bin_m) + 1  # beyond: deeper than any pixel, nothing grows
@@ -154,14 +160,13 @@ class PyramidSet:
             iparams=np.array(
                 [levels[0][0], levels[1][0], int(initial_step_px), self.near_samples, bins, span, max_pieces]
             ),
-            g_origin=np.zeros(3),
-            g_cell=1.0,
-            g_dims=np.ones(3, np.int64),
-            g_start=np.zeros(2, np.int64),
-            g_pts=np.zeros((0, 3)),
+            g_origin=origin,
+            g_cell=cell,
+            g_dims=dims,
+            g_start=start[: cells + 1],
+            g_pts=sorted_pts[:n_pts],
             steps=np.zeros(4, np.int64),
         )
-        self._grid = False
 
     # -- state ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -185,17 +190,8 @@ class PyramidSet:
         return [_pyramid(row) for row in self._frame.pyr[: len(self)]]
 
     def frame(self) -> Frame:
-        """The arrays the kernels take, with the near-field grid built."""
-        f = self._frame
-        if not self._grid:
-            pts = self._points[: self._near]
-            if self.remembered is not None and len(self.remembered):
-                pts = np.vstack([pts, self.remembered])
-            origin, cell, dims, start, sorted_pts = build_grid(pts, self.radius_m)
-            f = f._replace(g_origin=origin, g_cell=cell, g_dims=dims, g_start=start, g_pts=sorted_pts)
-            self._grid = True
-        self._frame = f
-        return f
+        """The arrays the kernels take."""
+        return self._frame
 
     def make_room(self) -> Frame:
         """Double the pyramid rows or the cache slots, whichever a kernel found short (`NEED_ROOM`)."""
@@ -272,22 +268,26 @@ class PyramidSet:
 
 class _Buffers:
     """The large arrays of a frame's pyramid set (the prepared depth image with its min tables, and room
-    for its near points, 1 MB at 160 x 120), kept per image shape and handed to the next frame's set:
-    allocated afresh each frame they cost more in page faults than the tables take to fill. A set gives
-    its buffers back when it is collected; a few sets alive at once get buffers of their own."""
+    for its near points and their grid, 1.6 MB at 160 x 120 besides the grid's cell starts, of which a
+    frame touches a few), kept per image shape and handed to the next frame's set: allocated afresh each
+    frame they cost more in page faults than the tables take to fill. A set gives its buffers back when
+    it is collected; a few sets alive at once get buffers of their own."""
 
     def __init__(self, keep: int = 4) -> None:
         self.keep = keep
         self.free: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
 
     def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
-        """(by_v, points (H W, 3), a row's scratch (W,))."""
+        """(by_v, a row's scratch (W,), then for the near-field grid: points (H W, 3), which (H W,),
+        start (nearfield.MAX_CELLS + 2,), sorted points (H W, 3), origin (3,), dims (3,))."""
         free = self.free.get(shape)
         if free:
             return free.pop()
         h, w = shape
         by_v = np.empty((_table_levels(h), h, w), np.float32)
-        return by_v, np.empty((h * w, 3)), np.empty(w)
+        n = h * w
+        grid = np.empty((n, 3)), np.empty(n, np.int64), np.empty(MAX_CELLS + 2, np.int64), np.empty((n, 3))
+        return (by_v, np.empty(w), *grid, np.empty(3), np.empty(3, np.int64))
 
     def give(self, shape: tuple[int, int], buffers) -> None:
         free = self.free.setdefault(shape, [])
@@ -347,7 +347,24 @@ def start_exit_time(coeffs: np.ndarray, duration_s: np.ndarray, radius_m: float)
 
 
 @kernel
-def _prepare(depth, invalid_depth_m, by_v, row):
+def _prepare(
+    depth, invalid_depth_m, by_v, row, fx, fy, cx, cy, reach_m, extra, cell_m, points, which, start, out,
+    origin, dims,
+):  # fmt: skip
+    """A frame's arrays, in one call: the depth image and its min tables (`_image`, which returns the
+    deepest pixel), and the near-field grid (nearfield.build_grid) of the pixels within reach_m
+    (`_backproject_into`) and the extra points. Returns (deepest, points, cell size, cells)."""
+    deepest = _image(depth, invalid_depth_m, by_v, row)
+    n = _backproject_into(depth, invalid_depth_m, fx, fy, cx, cy, reach_m, points)
+    for i in range(len(extra)):
+        points[n + i, 0], points[n + i, 1], points[n + i, 2] = extra[i, 0], extra[i, 1], extra[i, 2]
+    n += len(extra)
+    cell, cells = build_grid(points, n, cell_m, origin, dims, start, which, out)
+    return deepest, n, cell, cells
+
+
+@kernel
+def _image(depth, invalid_depth_m, by_v, row):
     """The min tables (`_min_tables`) of the depth image, non-finite and non-positive pixels replaced
     (invalid_depth_m >= 0), as float32 rounded towards the camera (exact for a sensor's float32 depth,
     and never deeper than the image otherwise). Returns the deepest. row (W,) is scratch. (Elementwise
