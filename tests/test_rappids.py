@@ -111,6 +111,36 @@ def test_vectorised_selection_matches_the_naive_loop():
         assert naive_stats.input_checks > 1
 
 
+def test_selection_walks_candidates_in_stable_argsort_order_with_ties_and_nan():
+    """The selection's heap takes candidates as numpy's stable argsort orders their costs (ties by index,
+    NaN last): it chooses the candidate, after the same checks, that the loop over that order does."""
+    from actors.planner.rappids import first_passing
+
+    scene = orchard_scene(length_m=12, poles=[(2.0, 0.1), (3.0, -0.5)], seed=2)
+    cfg = PlannerConfig()
+    rng = np.random.default_rng(5)
+    p0 = np.array([0.0, 0.0, 1.5])
+    cam = _camera(p0)
+    depth = scene.render(cam, K)
+    path = GlobalPath(np.array([[10.0, 0, 1.5]]))
+    path.start(p0)
+    goals, durs = sample_goals(rng, 200, K, cam, cfg, path.lookahead(p0, 3.0))
+    prims = min_jerk(p0, np.array([0.8, 0, 0]), np.zeros(3), goals, durs)
+    kw = {"invalid_depth_m": cfg.invalid_depth_m, "near_depth_m": cfg.near_depth_m}
+    chosen = set()
+    for _ in range(12):
+        costs = rng.integers(0, 4, len(prims)).astype(float)  # many ties
+        costs[rng.random(len(prims)) < 0.3] = np.nan
+        got, want = PlanStats(), PlanStats()
+        i = select(prims, costs, PyramidSet(depth, K, cfg.planning_radius_m, **kw), cam, cfg, got)
+        order = np.argsort(costs, kind="stable")
+        j = first_passing(prims, order, PyramidSet(depth, K, cfg.planning_radius_m, **kw), cam, cfg, want)
+        assert i == j
+        assert (got.input_checks, got.collision_checks) == (want.input_checks, want.collision_checks)
+        chosen.add(i)
+    assert len(chosen) > 3  # the ties really changed what was taken first
+
+
 @pytest.mark.slow
 def test_closed_loop_down_a_row_past_poles():
     scene = orchard_scene(length_m=12, poles=[(3.0, 0.0), (6.5, 0.3)], seed=1)
