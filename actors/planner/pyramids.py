@@ -131,12 +131,14 @@ class PyramidSet:
         # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free; a negative
         # depth is no different)
         invalid = max(float(invalid_depth_m), 0.0) + 0.0
+        depth = np.ascontiguousarray(depth)
+        exact = depth.dtype == np.float32 and float(np.float32(invalid)) == invalid  # nothing to round
         # the near surface points (seen, then remembered) are gridded for the near-field checks
         reach = float(near_depth_m) + float(radius_m) + 0.2
         k = intrinsics
         deepest, n_pts, cell, cells = _prepare(
-            np.ascontiguousarray(depth), invalid, by_v, row, k.fx, k.fy, k.cx, k.cy, reach, extra,
-            float(radius_m), points, which, start, sorted_pts, origin, dims,
+            depth, invalid, exact, by_v, row, k.fx, k.fy, k.cx, k.cy, reach, extra, float(radius_m),
+            points, which, start, sorted_pts, origin, dims,
         )  # fmt: skip
         self.k = intrinsics
         self.radius_m = float(radius_m)
@@ -348,13 +350,13 @@ def start_exit_time(coeffs: np.ndarray, duration_s: np.ndarray, radius_m: float)
 
 @kernel
 def _prepare(
-    depth, invalid_depth_m, by_v, row, fx, fy, cx, cy, reach_m, extra, cell_m, points, which, start, out,
-    origin, dims,
+    depth, invalid_depth_m, exact, by_v, row, fx, fy, cx, cy, reach_m, extra, cell_m, points, which,
+    start, out, origin, dims,
 ):  # fmt: skip
     """A frame's arrays, in one call: the depth image and its min tables (`_image`, which returns the
     deepest pixel), and the near-field grid (nearfield.build_grid) of the pixels within reach_m
     (`_backproject_into`) and the extra points. Returns (deepest, points, cell size, cells)."""
-    deepest = _image(depth, invalid_depth_m, by_v, row)
+    deepest = _image(depth, invalid_depth_m, exact, by_v, row)
     n = _backproject_into(depth, invalid_depth_m, fx, fy, cx, cy, reach_m, points)
     for i in range(len(extra)):
         points[n + i, 0], points[n + i, 1], points[n + i, 2] = extra[i, 0], extra[i, 1], extra[i, 2]
@@ -364,11 +366,11 @@ def _prepare(
 
 
 @kernel
-def _image(depth, invalid_depth_m, by_v, row):
+def _image(depth, invalid_depth_m, exact, by_v, row):
     """The min tables (`_min_tables`) of the depth image, non-finite and non-positive pixels replaced
-    (invalid_depth_m >= 0), as float32 rounded towards the camera (exact for a sensor's float32 depth,
-    and never deeper than the image otherwise). Returns the deepest. row (W,) is scratch. (Elementwise
-    loops: they vectorise.)"""
+    (invalid_depth_m >= 0), as float32 rounded towards the camera (nothing to round if `exact`: a
+    sensor's float32 depth; never deeper than the image otherwise). Returns the deepest. row (W,) is
+    scratch. (Elementwise loops: they vectorise.)"""
     h, w = depth.shape
     for u in range(w):
         row[u] = 0.0
@@ -380,7 +382,7 @@ def _image(depth, invalid_depth_m, by_v, row):
             row[u] = d if d > row[u] else row[u]  # each column's deepest
     # rounded down: a float32 above its depth (positive) steps to the next float32 below it
     bits = by_v[0].view(np.int32)
-    for v in range(h):
+    for v in range(0 if exact else h):
         for u in range(w):
             d = depth[v, u]
             d = d if (d > 0) & (d < np.inf) else invalid_depth_m
