@@ -3,8 +3,8 @@
 numba builds a kernel on its first call: from the disk cache in a few milliseconds each, or compiled in
 seconds if there is no cache yet (a fresh install). Either way that would land on the first frame a
 planner plans, so the planner actor, and `canopy bench planner` before it times anything, run one
-synthetic cluttered frame through every path first: selection, the batched check, the pyramid set
-making room for more pyramids, braking.
+synthetic cluttered frame through every path first: selection, the candidate loop over a given order
+(the reference loop's), the batched check, the pyramid set making room for more pyramids, braking.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from actors.messages import CameraIntrinsics
 from actors.planner.feasibility import input_feasible
 from actors.planner.jit import cache_stats
 from actors.planner.pyramids import PyramidSet, start_exit_time, world_to_camera
-from actors.planner.rappids import PlannerConfig, Rappids
+from actors.planner.rappids import PlannerConfig, PlanStats, Rappids, first_passing
 from actors.trajectory import min_jerk
 
 
@@ -55,6 +55,8 @@ def warm_up() -> WarmUp:
     goals = start + np.c_[rng.uniform(1, 4, 300), rng.uniform(-2, 2, 300), rng.normal(0, 0.3, 300)]
     prims = min_jerk(start, [1.0, 0.0, 0.0], np.zeros(3), goals, rng.uniform(2, 3, 300))
     input_feasible(prims)
+    reference = PyramidSet(depth, k, 0.35)
+    first_passing(prims, np.arange(len(prims)), reference, world_from_camera, planner.cfg, PlanStats())
     pyramids = PyramidSet(depth, k, 0.35, invalid_depth_m=4.0)
     t_from = start_exit_time(prims.coeffs, prims.duration_s, 0.3)
     pyramids.trajectories_free(world_to_camera(prims.coeffs, world_from_camera), t_from, prims.duration_s)
