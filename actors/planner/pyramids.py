@@ -714,6 +714,8 @@ def blocked_at(f, c, t_from, t_to, samples, p0_clear_m):
     covers: depth beyond the near field and, when p0_clear_m >= 0, at least p0_clear_m from the start
     p(t_from) (as past the start's free radius, with 1e-3 m to spare). True means `trajectory_free` is
     False, found without growing a pyramid."""
+    if not t_to > t_from:
+        return False
     near = f.fparams[1] + 1e-3
     x0, y0, z0 = axis_at(c, 0, t_from), axis_at(c, 1, t_from), axis_at(c, 2, t_from)
     clear2 = (p0_clear_m + 1e-3) ** 2
