@@ -24,9 +24,12 @@ Depth images are taken as rectified pinhole images (a RealSense depth stream is)
 compared at float32 precision, rounded towards the camera (exact for a sensor's float32 depth).
 
 The checks are compiled (numba, nopython): one trajectory at a time with early exits, pyramids grown
-on demand inside the check. The frame's pyramids, their cache and the near-field grid are plain arrays
-(`Frame`) that the kernels fill in place; `PyramidSet` owns them, makes room between kernel calls, and
-is what the rest of the planner uses.
+on demand inside the check. Before any pyramid is grown, a trajectory is refused if at one of a few
+times in the checked stretch its ball's image footprint sees something nearer than the ball's far side
+(`blocked_at`): no pyramid could hold it there, so the verdict is the same, only found without growing.
+The frame's pyramids, their cache and the near-field grid are plain arrays (`Frame`) that the kernels
+fill in place; `PyramidSet` owns them, makes room between kernel calls, and is what the rest of the
+planner uses.
 """
 
 from __future__ import annotations
@@ -38,8 +41,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from actors.messages import CameraIntrinsics
-from actors.planner.jit import allocating, kernel
-from actors.planner.nearfield import build_grid, stretch_free
+from actors.planner.jit import kernel
+from actors.planner.nearfield import MAX_CELLS, build_grid, stretch_free
 from actors.planner.polyroots import WORKSPACE, horner, roots_on, to_unit, unit_nonneg
 
 
@@ -66,9 +69,7 @@ class Pyramid:
 Frame = namedtuple(
     "Frame",
     [
-        "depth",  # (H, W) with invalid pixels replaced
-        "by_v",  # sparse tables of column minima (see _min_tables)
-        "by_u",  # ... and of row minima
+        "by_v",  # sparse tables of column minima of the depth image (see _min_tables)
         "pyr",  # (capacity, 17): u0, u1, v0, v1, base depth, the four inward normals (4 x 3)
         "keys",  # open-addressing hash of cache keys (-1 empty) ...
         "vals",  # ... to pyramid indices (-1: none could be grown there)
@@ -87,6 +88,7 @@ Frame = namedtuple(
 )
 # meta: pyramids, growth attempts, lookups, piece-pyramid tests, cache entries
 _MCOUNT, _MGROW, _MLOOKUPS, _MTESTS, _MENTRIES = 0, 1, 2, 3, 4
+PRECHECK_SAMPLES = 8  # times at which `blocked_at` looks for a ball no pyramid could hold
 NEED_ROOM = -2  # a kernel stopped before a trajectory that might not fit; make room and call again
 _MARGIN_M = 1e-9  # how far inside a pyramid a ball must be to be held (see _holds)
 
@@ -116,12 +118,28 @@ class PyramidSet:
                 f"depth_m: expected shape ({intrinsics.height}, {intrinsics.width}) from the intrinsics, "
                 f"got {depth.shape}"
             )
-        # the prepared depth image and its min tables live in buffers reused across frames (see _Buffers)
+        # the prepared depth image, its min tables and the near-field grid live in buffers reused across
+        # frames (see _Buffers)
         buffers = _BUFFERS.take(depth.shape)
         weakref.finalize(self, _BUFFERS.give, depth.shape, buffers)
-        self._depth, by_v, by_u = buffers
-        # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free)
-        deepest = _prepare(np.ascontiguousarray(depth), float(invalid_depth_m), self._depth)
+        by_v, row, points, which, start, sorted_pts, origin, dims = buffers
+        extra = np.zeros((0, 3)) if remembered_points_c is None else np.asarray(remembered_points_c, float)
+        extra = np.ascontiguousarray(extra.reshape(-1, 3))
+        if len(extra):  # the remembered points too: room of this set's own
+            n = len(points) + len(extra)
+            points, which, sorted_pts = np.empty((n, 3)), np.empty(n, np.int64), np.empty((n, 3))
+        # invalid pixels become obstacles at `invalid_depth_m` (0: at the camera, never free; a negative
+        # depth is no different)
+        invalid = max(float(invalid_depth_m), 0.0) + 0.0
+        depth = np.ascontiguousarray(depth)
+        exact = depth.dtype == np.float32 and float(np.float32(invalid)) == invalid  # nothing to round
+        # the near surface points (seen, then remembered) are gridded for the near-field checks
+        reach = float(near_depth_m) + float(radius_m) + 0.2
+        k = intrinsics
+        deepest, n_pts, cell, cells = _prepare(
+            depth, invalid, exact, by_v, row, k.fx, k.fy, k.cx, k.cy, reach, extra, float(radius_m),
+            points, which, start, sorted_pts, origin, dims,
+        )  # fmt: skip
         self.k = intrinsics
         self.radius_m = float(radius_m)
         self.block_px = int(block_px)
@@ -129,16 +147,12 @@ class PyramidSet:
         self.near_depth_m = float(near_depth_m)
         self.near_samples = int(near_samples)
         self.max_pieces = int(max_pieces)
-        self.remembered = None if remembered_points_c is None else np.asarray(remembered_points_c, float)
         # coarse to fine: a shared pyramid for a block of pixels and a depth bin, in two sizes
         levels = ((4 * self.block_px, 2 * self.depth_bin_m), (self.block_px, self.depth_bin_m))
         bins = int(deepest // self.depth_bin_m) + 1  # beyond: deeper than any pixel, nothing grows
         span = max(bins, int(deepest * 100) + 2)
-        k = intrinsics
         self._frame = Frame(
-            depth=self._depth,
             by_v=by_v,
-            by_u=by_u,
             pyr=np.empty((256, 17)),
             keys=np.full(1024, -1, np.int64),
             vals=np.empty(1024, np.int64),
@@ -148,15 +162,13 @@ class PyramidSet:
             iparams=np.array(
                 [levels[0][0], levels[1][0], int(initial_step_px), self.near_samples, bins, span, max_pieces]
             ),
-            g_origin=np.zeros(3),
-            g_cell=1.0,
-            g_dims=np.ones(3, np.int64),
-            g_start=np.zeros(2, np.int64),
-            g_pts=np.zeros((0, 3)),
+            g_origin=origin,
+            g_cell=cell,
+            g_dims=dims,
+            g_start=start[: cells + 1],
+            g_pts=sorted_pts[:n_pts],
             steps=np.zeros(4, np.int64),
         )
-        self._tables = False
-        self._grid = False
 
     # -- state ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -180,21 +192,8 @@ class PyramidSet:
         return [_pyramid(row) for row in self._frame.pyr[: len(self)]]
 
     def frame(self) -> Frame:
-        """The arrays the kernels take, with the depth tables and the near-field grid built."""
-        f = self._frame
-        if not self._tables:
-            _min_tables(f.depth, f.by_v, f.by_u)
-            self._tables = True
-        if not self._grid:
-            k = self.k
-            pts = backproject(f.depth, k.fx, k.fy, k.cx, k.cy, self.near_depth_m + self.radius_m + 0.2)
-            if self.remembered is not None and len(self.remembered):
-                pts = np.vstack([pts, self.remembered])
-            origin, cell, dims, start, sorted_pts = build_grid(pts, self.radius_m)
-            f = f._replace(g_origin=origin, g_cell=cell, g_dims=dims, g_start=start, g_pts=sorted_pts)
-            self._grid = True
-        self._frame = f
-        return f
+        """The arrays the kernels take."""
+        return self._frame
 
     def make_room(self) -> Frame:
         """Double the pyramid rows or the cache slots, whichever a kernel found short (`NEED_ROOM`)."""
@@ -270,22 +269,27 @@ class PyramidSet:
 
 
 class _Buffers:
-    """The large arrays of a frame's pyramid set (the prepared depth image and its min tables, 2.5 MB at
-    160 x 120), kept per image shape and handed to the next frame's set: allocated afresh each frame
-    they cost more in page faults than the tables take to fill. A set gives its buffers back when it is
-    collected; a few sets alive at once get buffers of their own."""
+    """The large arrays of a frame's pyramid set (the prepared depth image with its min tables, and room
+    for its near points and their grid, 1.6 MB at 160 x 120 besides the grid's cell starts, of which a
+    frame touches a few), kept per image shape and handed to the next frame's set: allocated afresh each
+    frame they cost more in page faults than the tables take to fill. A set gives its buffers back when
+    it is collected; a few sets alive at once get buffers of their own."""
 
     def __init__(self, keep: int = 4) -> None:
         self.keep = keep
-        self.free: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self.free: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
 
-    def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
+        """(by_v, a row's scratch (W,), then for the near-field grid: points (H W, 3), which (H W,),
+        start (nearfield.MAX_CELLS + 2,), sorted points (H W, 3), origin (3,), dims (3,))."""
         free = self.free.get(shape)
         if free:
             return free.pop()
         h, w = shape
         by_v = np.empty((_table_levels(h), h, w), np.float32)
-        return np.empty((h, w)), by_v, np.empty((_table_levels(w), h, w), np.float32)
+        n = h * w
+        grid = np.empty((n, 3)), np.empty(n, np.int64), np.empty(MAX_CELLS + 2, np.int64), np.empty((n, 3))
+        return (by_v, np.empty(w), *grid, np.empty(3), np.empty(3, np.int64))
 
     def give(self, shape: tuple[int, int], buffers) -> None:
         free = self.free.setdefault(shape, [])
@@ -313,7 +317,9 @@ def _pyramid(row: np.ndarray) -> Pyramid:
 
 def surface_points(depth_m: np.ndarray, k: CameraIntrinsics, max_depth_m: float, voxel_m: float = 0.05):
     """Valid pixels no deeper than `max_depth_m`, back-projected (camera frame), one per voxel: (N, 3)."""
-    pts = backproject(np.asarray(depth_m, float), k.fx, k.fy, k.cx, k.cy, max_depth_m)
+    depth = np.ascontiguousarray(depth_m, dtype=float)
+    pts = np.empty((depth.size, 3))
+    pts = pts[: _backproject_into(depth, 0.0, k.fx, k.fy, k.cx, k.cy, max_depth_m, pts)]
     if len(pts):
         _, first = np.unique(np.floor(pts / voxel_m).astype(np.int64), axis=0, return_index=True)
         pts = pts[np.sort(first)]
@@ -343,40 +349,74 @@ def start_exit_time(coeffs: np.ndarray, duration_s: np.ndarray, radius_m: float)
 
 
 @kernel
-def _prepare(depth, invalid_depth_m, out):
-    """Into out: the depth image with non-finite and non-positive pixels replaced; returns the deepest."""
-    deepest = 0.0
-    for v in range(depth.shape[0]):
-        for u in range(depth.shape[1]):
+def _prepare(
+    depth, invalid_depth_m, exact, by_v, row, fx, fy, cx, cy, reach_m, extra, cell_m, points, which,
+    start, out, origin, dims,
+):  # fmt: skip
+    """A frame's arrays, in one call: the depth image and its min tables (`_image`, which returns the
+    deepest pixel), and the near-field grid (nearfield.build_grid) of the pixels within reach_m
+    (`_backproject_into`) and the extra points. Returns (deepest, points, cell size, cells)."""
+    deepest = _image(depth, invalid_depth_m, exact, by_v, row)
+    n = _backproject_into(depth, invalid_depth_m, fx, fy, cx, cy, reach_m, points)
+    for i in range(len(extra)):
+        points[n + i, 0], points[n + i, 1], points[n + i, 2] = extra[i, 0], extra[i, 1], extra[i, 2]
+    n += len(extra)
+    cell, cells = build_grid(points, n, cell_m, origin, dims, start, which, out)
+    return deepest, n, cell, cells
+
+
+@kernel
+def _image(depth, invalid_depth_m, exact, by_v, row):
+    """The min tables (`_min_tables`) of the depth image, non-finite and non-positive pixels replaced
+    (invalid_depth_m >= 0), as float32 rounded towards the camera (nothing to round if `exact`: a
+    sensor's float32 depth; never deeper than the image otherwise). Returns the deepest. row (W,) is
+    scratch. (Elementwise loops: they vectorise.)"""
+    h, w = depth.shape
+    for u in range(w):
+        row[u] = 0.0
+    for v in range(h):
+        for u in range(w):
             d = depth[v, u]
-            if not (np.isfinite(d) and d > 0):
-                d = invalid_depth_m
-            out[v, u] = d
-            deepest = max(deepest, d)
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            by_v[0, v, u] = np.float32(d)
+            row[u] = d if d > row[u] else row[u]  # each column's deepest
+    # rounded down: a float32 above its depth (positive) steps to the next float32 below it
+    bits = by_v[0].view(np.int32)
+    for v in range(0 if exact else h):
+        for u in range(w):
+            d = depth[v, u]
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            bits[v, u] -= np.int32(by_v[0, v, u] > d)
+    _min_tables(by_v)
+    deepest = 0.0
+    for u in range(w):
+        deepest = max(deepest, row[u])
     return deepest
 
 
-@allocating
-def backproject(depth, fx, fy, cx, cy, max_depth_m):
-    """Pixels with a finite depth in (0, max_depth_m], row-major, as camera-frame points (N, 3)."""
+@kernel
+def _backproject_into(depth, invalid_depth_m, fx, fy, cx, cy, max_depth_m, out):
+    """Into out (at least H W rows): pixels with a depth in (0, max_depth_m] (non-finite and
+    non-positive ones at invalid_depth_m), row-major, as camera-frame points; returns how many."""
     h, w = depth.shape
-    n = 0
-    for v in range(h):
-        for u in range(w):
-            d = depth[v, u]
-            if d > 0 and d <= max_depth_m:
-                n += 1
-    out = np.empty((n, 3))
     i = 0
     for v in range(h):
+        near = 0  # counted first (a loop that vectorises): most rows have no pixel this near
         for u in range(w):
             d = depth[v, u]
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            near += (d > 0) & (d <= max_depth_m)
+        if near == 0:
+            continue
+        for u in range(w):
+            d = depth[v, u]
+            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
             if d > 0 and d <= max_depth_m:
                 out[i, 0] = (u - cx) / fx * d
                 out[i, 1] = (v - cy) / fy * d
                 out[i, 2] = d
                 i += 1
-    return out
+    return i
 
 
 @kernel
@@ -572,7 +612,9 @@ def _free_rows(f, c, t_from, t_to, out, start, ws):
     for i in range(start, len(c)):
         if not has_room(f):
             return i
-        out[i] = trajectory_free(f, c[i], t_from[i], t_to[i], ws, 0)
+        out[i] = not blocked_at(f, c[i], t_from[i], t_to[i], PRECHECK_SAMPLES, -1.0) and trajectory_free(
+            f, c[i], t_from[i], t_to[i], ws, 0
+        )
     return len(c)
 
 
@@ -643,6 +685,53 @@ def _cached(f, key, u, v, required):
 
 
 @kernel
+def _may_fit(f, x, y, z):
+    """False only if no pyramid can hold the ball at (x, y, z): a pyramid holding it spans, in the image,
+    at least the ball's footprint (the pixels between the rays through x -+ r and y -+ r at depth z),
+    inside the image, and its base is no nearer than z + r, so every footprint pixel is at least z + r
+    deep. Slack (1e-4 px, 1e-6 m) towards True keeps the answer sound under rounding; True when unsure."""
+    if not (z > 1e-6 and np.isfinite(x) and np.isfinite(y)):
+        return True
+    r = f.fparams[0]
+    fx, fy, cx, cy = f.camera[0], f.camera[1], f.camera[2], f.camera[3]
+    h, w = f.by_v.shape[1], f.by_v.shape[2]
+    # a holding rectangle [u0, u1] x [v0, v1] has u0 <= a, u1 >= b, v0 <= c, v1 >= d
+    a = np.floor(fx * (x - r) / z + cx + 0.5 + 1e-4)
+    b = np.ceil(fx * (x + r) / z + cx - 0.5 - 1e-4)
+    c = np.floor(fy * (y - r) / z + cy + 0.5 + 1e-4)
+    d = np.ceil(fy * (y + r) / z + cy - 0.5 - 1e-4)
+    if a < 0 or b > w - 1 or c < 0 or d > h - 1:
+        return False
+    if a > b or c > d:
+        return True
+    return _strip_at_least(f, int(a), int(b), int(c), int(d), z + r - 1e-6)
+
+
+@kernel
+def blocked_at(f, c, t_from, t_to, samples, p0_clear_m):
+    """Whether, at one of `samples` times evenly spaced from t_to back to t_from, the trajectory c (3, D)
+    (camera frame) puts the ball where no pyramid can hold it (`_may_fit`), at a time the pyramid check
+    covers: depth beyond the near field and, when p0_clear_m >= 0, at least p0_clear_m from the start
+    p(t_from) (as past the start's free radius, with 1e-3 m to spare). True means `trajectory_free` is
+    False, found without growing a pyramid."""
+    if not t_to > t_from:
+        return False
+    near = f.fparams[1] + 1e-3
+    x0, y0, z0 = axis_at(c, 0, t_from), axis_at(c, 1, t_from), axis_at(c, 2, t_from)
+    clear2 = (p0_clear_m + 1e-3) ** 2
+    for s in range(samples):
+        t = t_to - s * (t_to - t_from) / max(samples - 1, 1)
+        x, y, z = axis_at(c, 0, t), axis_at(c, 1, t), axis_at(c, 2, t)
+        if not z >= near:
+            continue
+        if p0_clear_m >= 0 and not (x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2 >= clear2:
+            continue
+        if not _may_fit(f, x, y, z):
+            return True
+    return False
+
+
+@kernel
 def _lookup(f, x, y, z, exclude):
     """Index of a pyramid holding the vehicle ball at (x, y, z), never `exclude`; -1 if none. Coarse to
     fine: the block's pyramid for the point's depth bin at two sizes, then one for its own pixel."""
@@ -650,11 +739,13 @@ def _lookup(f, x, y, z, exclude):
     if not z > 1e-6:
         return -1
     fx, fy, cx, cy = f.camera[0], f.camera[1], f.camera[2], f.camera[3]
-    w, h = f.depth.shape[1], f.depth.shape[0]
+    h, w = f.by_v.shape[1], f.by_v.shape[2]
     uf = np.floor(fx * x / z + cx + 0.5)
     vf = np.floor(fy * y / z + cy + 0.5)
     if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
         return -1
+    if not _may_fit(f, x, y, z):
+        return -1  # nothing to grow: no pyramid could hold it
     u, v = int(uf), int(vf)
     r = f.fparams[0]
     bins, span = f.iparams[4], f.iparams[5]
@@ -706,59 +797,62 @@ def _table_levels(n: int) -> int:
 
 
 @kernel
-def _min_tables(depth, by_v, by_u):
-    """Into by_v, by_u: 1-D sparse tables of the depth image, down the columns (by_v[a, v, u] is the
-    least depth of rows v .. v + 2^a - 1 in column u) and along the rows (by_u[b, v, u], columns
-    u .. u + 2^b - 1), so that the least depth of a strip is two lookups per column (or row) of it.
+def _min_tables(by_v):
+    """Levels 1 on of by_v from the depth image in by_v[0]: a 1-D sparse table down the columns (by_v[a,
+    v, u] is the least depth of rows v .. v + 2^a - 1 in column u), so that the least depth of a strip
+    is two lookups per column of it, along rows of the table (contiguous: the strip tests vectorise).
     The tables are float32 (half the memory to fill and to read), each depth rounded towards the camera:
-    exact for a sensor's float32 depth, and never deeper than the image otherwise."""
-    h, w = depth.shape
-    for v in range(h):
-        for u in range(w):
-            d = depth[v, u]
-            d32 = np.float32(d)
-            if d32 > d:
-                d32 = np.nextafter(d32, np.float32(-np.inf))
-            by_v[0, v, u] = d32
-            by_u[0, v, u] = d32
-    for a in range(1, by_v.shape[0]):
-        half = 1 << (a - 1)
-        for v in range(h - (1 << a) + 1):
-            for u in range(w):
-                by_v[a, v, u] = min(by_v[a - 1, v, u], by_v[a - 1, v + half, u])
-    for b in range(1, by_u.shape[0]):
-        half = 1 << (b - 1)
-        for v in range(h):
-            for u in range(w - (1 << b) + 1):
-                by_u[b, v, u] = min(by_u[b - 1, v, u], by_u[b - 1, v, u + half])
+    exact for a sensor's float32 depth, and never deeper than the image otherwise. Each level is one
+    elementwise pass over the flat image."""
+    levels, h, w = by_v.shape
+    n = h * w
+    flat = by_v.reshape(levels * n)
+    for a in range(1, levels):
+        src, m = (a - 1) * n, (h - (1 << a) + 1) * w
+        shift = (1 << (a - 1)) * w
+        _min_of(flat[src : src + m], flat[src + shift : src + shift + m], flat[a * n : a * n + m])
 
 
 @kernel
-def _columns_min(by_v, u0, u1, v0, v1):
+def _min_of(a, b, out):
+    """out = elementwise min(a, b) (no NaN here). A kernel of its own, on three 1-D views: so that the
+    loop vectorises."""
+    for i in range(len(out)):
+        x, y = a[i], b[i]
+        out[i] = x if x < y else y
+
+
+@kernel
+def _strip_min(f, u0, u1, v0, v1):
+    """The least depth of the strip [u0, u1] x [v0, v1]."""
     a = _log2(v1 - v0 + 1)
     va = v1 - (1 << a) + 1
     m = np.inf
     for u in range(u0, u1 + 1):
-        m = min(m, by_v[a, v0, u], by_v[a, va, u])
+        m = min(m, f.by_v[a, v0, u], f.by_v[a, va, u])
     return m
 
 
 @kernel
-def _rows_min(by_u, u0, u1, v0, v1):
-    b = _log2(u1 - u0 + 1)
-    ub = u1 - (1 << b) + 1
-    m = np.inf
-    for v in range(v0, v1 + 1):
-        m = min(m, by_u[b, v, u0], by_u[b, v, ub])
-    return m
+def _strip_at_least(f, u0, u1, v0, v1, req):
+    """Whether every pixel of the strip [u0, u1] x [v0, v1] is at least req deep. Compared in float32
+    (twice the lanes): x >= req exactly when x >= the least float32 >= req."""
+    req32 = np.float32(req)
+    if req32 < req:
+        req32 = np.nextafter(req32, np.float32(np.inf))
+    a = _log2(v1 - v0 + 1)
+    va = v1 - (1 << a) + 1
+    nearer = 0
+    for u in range(u0, u1 + 1):
+        nearer += (f.by_v[a, v0, u] < req32) | (f.by_v[a, va, u] < req32)
+    return nearer == 0
 
 
 @kernel
 def _grow_into(f, u, v, req, rows, i):
     """Grow the rectangle around seed (u, v) (whose depth is at least req) side by side while its pixels
     are at least req deep; write it into rows[i]: u0, u1, v0, v1, least depth, inward unit normals."""
-    h, w = f.depth.shape
-    by_v, by_u = f.by_v, f.by_u
+    h, w = f.by_v.shape[1], f.by_v.shape[2]
     u0, u1, v0, v1 = u, u, v, v
     steps = f.steps
     for side in range(4):
@@ -772,16 +866,16 @@ def _grow_into(f, u, v, req, rows, i):
                 continue
             if side == 0:
                 m = min(s, u0)
-                free = m > 0 and _columns_min(by_v, u0 - m, u0 - 1, v0, v1) >= req
+                free = m > 0 and _strip_at_least(f, u0 - m, u0 - 1, v0, v1, req)
             elif side == 1:
                 m = min(s, w - 1 - u1)
-                free = m > 0 and _columns_min(by_v, u1 + 1, u1 + m, v0, v1) >= req
+                free = m > 0 and _strip_at_least(f, u1 + 1, u1 + m, v0, v1, req)
             elif side == 2:
                 m = min(s, v0)
-                free = m > 0 and _rows_min(by_u, u0, u1, v0 - m, v0 - 1) >= req
+                free = m > 0 and _strip_at_least(f, u0, u1, v0 - m, v0 - 1, req)
             else:
                 m = min(s, h - 1 - v1)
-                free = m > 0 and _rows_min(by_u, u0, u1, v1 + 1, v1 + m) >= req
+                free = m > 0 and _strip_at_least(f, u0, u1, v1 + 1, v1 + m, req)
             if m == 0:
                 steps[side] = 0
             elif free:
@@ -801,7 +895,7 @@ def _grow_into(f, u, v, req, rows, i):
     a_l, a_r = (u0 - 0.5 - cx) / fx, (u1 + 0.5 - cx) / fx
     b_t, b_b = (v0 - 0.5 - cy) / fy, (v1 + 0.5 - cy) / fy
     rows[i, 0], rows[i, 1], rows[i, 2], rows[i, 3] = u0, u1, v0, v1
-    rows[i, 4] = _rows_min(by_u, u0, u1, v0, v1)
+    rows[i, 4] = _strip_min(f, u0, u1, v0, v1)
     normals = ((1.0, 0.0, -a_l), (-1.0, 0.0, a_r), (0.0, 1.0, -b_t), (0.0, -1.0, b_b))
     for face in range(4):
         nx, ny, nz = normals[face]
