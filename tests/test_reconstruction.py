@@ -10,7 +10,8 @@ import pytest
 from actors.messages import CameraIntrinsics, Odometry
 from actors.poses import PoseTrack
 from actors.reconstruction.assign import assign_trees
-from actors.reconstruction.cluster import cluster_landmarks, seen_views
+from actors.reconstruction.cluster import cluster_landmarks
+from actors.reconstruction.evidence import REASONS, fruit_evidence
 from actors.reconstruction.score import FruitTable, score, visible_truth
 from actors.reconstruction.triangulate import (
     FrameObservations,
@@ -150,54 +151,89 @@ def test_two_boxes_on_one_fruit_join_and_touching_fruit_stay_apart():
         assert np.linalg.norm(x - pts[keys[0][1] % 200]) < 0.03
 
 
-def test_a_fruit_counts_once_views_show_enough_of_it():
-    """Seen share: box area over the whole fruit's box at the landmark. A fruit only ever seen through a
-    gap (boxes 0.4 x 0.4 of its outline: 16%) is a landmark but shows in no view. (The scene's boxes
-    are 2 f r / z, which off the axis is cos(theta) of the fruit's true image: views here are within
-    22 degrees of the axis, so shares read up to 7.4% low.)"""
-    r = 0.04
-    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
+def test_position_sigma_is_the_landmarks_spread_under_box_noise():
+    """The reported sigma (the largest standard deviation of a landmark's position, from its views'
+    geometry and the flight's box-centre scatter) against the truth: over noise draws, each point's
+    error along its loosest direction (depth, seen from the side) has about that spread."""
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (15, 3))
+    err, sig = [], []
+    for seed in range(12):
+        lm = triangulate_known_poses(scene(pts, noise_px=1.0, seed=seed), {"cam": INTR})
+        assert len(lm) == 15
+        order = [key[1] for key in lm.keys]
+        err.append(np.linalg.norm(lm.xyz - pts[order], axis=1))
+        sig.append(lm.position_sigma_m)
+        assert 0.7 < lm.stats["box_centre_sigma_px"] < 1.3  # the flight's own scatter: the noise drawn
+    err, sig = np.array(err), np.array(sig)
+    ratio = np.sqrt(np.mean(err**2, axis=0)) / sig.mean(axis=0)  # per point over the draws
+    assert 0.8 < np.median(ratio) < 1.3, ratio  # the error's other axes add a little to its norm
+    assert np.all(sig < 0.03)  # 1 px at 3-4.5 m over a 2 m stretch of path: one to three centimetres
 
-    def gap(k, keys, uv, wh):
-        wh[[key[1] == 1 for key in keys]] *= 0.4
-        return keys, uv, wh
 
-    lm = triangulate_known_poses(
-        _edit(scene(pts, radius_m=r), gap), {"cam": INTR}, TriangulationConfig(fruit_radius_m=r)
-    )
-    assert len(lm) == 2
-    share = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
-    assert share[0].min() >= 0.95 and share[0].max() <= 1.01
-    assert share[1].min() >= 0.16 * 0.92 and share[1].max() <= 0.16 * 1.01
-    clusters = cluster_landmarks(lm.xyz, lm.n_obs, r)
-    seen = seen_views(clusters, lm.seen_share, 0.32)
-    counted = clusters.subset(seen >= 3)
-    assert len(counted) == 1 and np.linalg.norm(counted.centres[0] - pts[0]) < 0.03
-    assert sorted(counted.labels.tolist()) == [-1, 0]
+def test_a_fruit_counts_once_its_views_pin_it_down():
+    """Fruit seen from a 2 m stretch of the path are located to millimetres and count. One seen in 3
+    frames 1 cm apart gets a landmark (the depth prior places it from its box sizes) but its depth is
+    loose by the prior's spread, decimetres: it might be any fruit along those rays, so it does not."""
+    rng = np.random.default_rng(3)
+    far = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (10, 3))
+    near = np.array([[-0.9, 3.5, 1.2]])
+    base = scene(far, n_frames=20, radius_m=0.04)
+    short = scene(near, n_frames=3, step=0.01, radius_m=0.04, key_of=lambda i, k: 50)
+    frames = base + [FrameObservations("s" + f.name, *astuple_tail(f)) for f in short]
+    lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=0.04))
+    assert len(lm) == 11
+    ev = fruit_evidence(lm, 0.04, 0.75)
+    short_one = [key[1] == 50 for key in lm.keys]
+    assert ev.counted.tolist() == [not s for s in short_one]
+    assert lm.position_sigma_m[short_one][0] > 0.1 and lm.position_sigma_m[~np.array(short_one)].max() < 0.01
+    assert ev.summary() == {"not_located": 1, "not_fruit_coloured": 0, "not_one_fruit": 0}
 
 
 def test_a_view_shows_no_more_of_a_fruit_than_its_fruit_pixels():
-    """Whole-fruit boxes on both points; the second's boxes hold fruit pixels for a tenth of its disc
-    (a fruit behind a lattice of leaves, or soil the detector took for one): its fruit share is that
-    tenth and no view of it counts, while the first, whose boxes hold its whole disc in fruit pixels,
-    shows all of itself in both measures."""
+    """Whole-fruit boxes on three points. The second's boxes hold fruit pixels for a tenth of its disc
+    (a fruit behind a lattice of leaves): its fruit share is that tenth, and it still counts, since its
+    views show fruit colour. The third's boxes hold none (a box on a leaf that stays put): it is located
+    as well as the others, but not fruit, so it does not count. The first shows all of itself in both
+    measures."""
     r = 0.04
-    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
+    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5], [-0.5, 3.8, 1.3]])
     frames = []
     for f in scene(pts, radius_m=r):
         disc = np.pi * (f.box_wh_px[:, 0] / 2) * (f.box_wh_px[:, 1] / 2)  # px of the whole fruit's disc
-        frames.append(replace(f, fruit_px=np.where([k[1] == 1 for k in f.keys], 0.1, 1.0) * disc))
+        colour = np.array([{0: 1.0, 1: 0.1, 2: 0.0}[k[1]] for k in f.keys])
+        frames.append(replace(f, fruit_px=colour * disc))
     lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
     box = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
     fruit = {k[1]: sh for k, sh in zip(lm.keys, lm.fruit_share)}
-    for k in (0, 1):  # the scene's boxes are 2 f r / z: up to 7.4% small off the axis (see above)
+    for k in (0, 1, 2):  # the scene's boxes are 2 f r / z: up to 7.4% small off the axis (see above)
         assert box[k].min() >= 0.92 and box[k].max() <= 1.01
     np.testing.assert_allclose(fruit[0], 1.0, atol=0.05)
     np.testing.assert_allclose(fruit[1], 0.1, atol=0.01)
-    clusters = cluster_landmarks(lm.xyz, lm.n_obs, r)
-    seen = seen_views(clusters, lm.seen_share, 0.32, lm.fruit_share, 0.3)
-    assert sorted(seen.tolist()) == [0, len(fruit[0])]
-    assert sorted(seen_views(clusters, lm.seen_share, 0.32).tolist()) == [len(fruit[1]), len(fruit[0])]
+    np.testing.assert_allclose(fruit[2], 0.0)
+    ev = fruit_evidence(lm, r, 0.75)
+    got = {k[1]: (bool(c), int(why)) for k, c, why in zip(lm.keys, ev.counted, ev.reason)}
+    assert got == {0: (True, -1), 1: (True, -1), 2: (False, REASONS.index("not_fruit_coloured"))}
+
+
+def test_a_box_over_a_bunch_is_not_one_fruit():
+    """Boxes three fruit wide and two high around one landmark (a bunch boxed as one): nine times a
+    whole fruit's box at its depth, far beyond the spread of box size against depth that the scene's
+    well-seen fruit show, so it does not stand for one fruit."""
+    r = 0.04
+    rng = np.random.default_rng(5)
+    pts = np.vstack([rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (8, 3)), [[0.1, 3.6, 1.1]]])
+
+    def bunch(k, keys, uv, wh):
+        wh[[key[1] == 8 for key in keys]] *= [3.0, 3.0]
+        return keys, uv, wh
+
+    lm = triangulate_known_poses(
+        _edit(scene(pts, radius_m=r), bunch), {"cam": INTR}, TriangulationConfig(fruit_radius_m=r)
+    )
+    ev = fruit_evidence(lm, r, 0.75)
+    why = {k[1]: int(w) for k, w in zip(lm.keys, ev.reason)}
+    assert why == {**{i: -1 for i in range(8)}, 8: REASONS.index("not_one_fruit")}
 
 
 def _sphere_image(c_cam: np.ndarray, r: float) -> tuple[float, float, int]:

@@ -50,24 +50,3 @@ def cluster_landmarks(
     wsum = np.bincount(labels, weights=w, minlength=k)
     sizes = np.bincount(labels, minlength=k)
     return Clusters(labels, sums / wsum[:, None], sizes, wsum)
-
-
-def seen_views(
-    clusters: Clusters,
-    seen_share: list[np.ndarray],
-    min_share: float,
-    fruit_share: list[np.ndarray] | None = None,
-    min_fruit_share: float = 0.0,
-) -> np.ndarray:
-    """Per cluster, the views (over all its landmarks) whose box showed `min_share` or more of the fruit
-    and, where measured (not NaN), whose fruit pixels showed `min_fruit_share` or more of it."""
-    out = np.zeros(len(clusters), np.int64)
-    fruit = fruit_share if fruit_share is not None else [None] * len(seen_share)
-    for label, shares, px in zip(clusters.labels, seen_share, fruit):
-        if label >= 0:
-            ok = np.asarray(shares) >= min_share
-            if px is not None:
-                px = np.asarray(px, np.float64)
-                ok &= np.isnan(px) | (px >= min_fruit_share)
-            out[label] += int(np.sum(ok))
-    return out

@@ -16,7 +16,8 @@ import numpy as np
 
 from actors.messages import Detections, Tracks
 from actors.reconstruction.assign import assign_trees
-from actors.reconstruction.cluster import Clusters, cluster_landmarks, seen_views
+from actors.reconstruction.cluster import Clusters, cluster_landmarks
+from actors.reconstruction.evidence import fruit_evidence
 from actors.reconstruction.flight_data import FlightData
 from actors.reconstruction.frame_pass import frame_pass
 from actors.reconstruction.triangulate import (
@@ -46,21 +47,14 @@ class CountConfig:
     tracker: ByteTrackConfig = FRUIT_TRACKING  # see multi_camera.py
     nested_share: float | None = FRUIT_NESTED_SHARE  # None: nested boxes are not merged
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
-    # A fruit counts once views show enough of it: `min_seen_views` views whose box is at least
-    # `min_seen_share` of the whole fruit's box there (larger off the optical axis, as the fruit's image
-    # is; see triangulate.py). The share is a quarter of the fruit's disc expressed as a share of its box
-    # (a disc fills pi/4 of its box: 0.25 * 4 / pi = 0.32), the simulator's own rule for a fruit seen in
-    # a frame. Fruit glimpsed through gaps in the leaves, which the detector also finds, stay out.
-    min_seen_views: int = 3
-    min_seen_share: float = 0.32
-    # ... and whose fruit pixels (a colour model learnt from the flight's confident boxes, rim and
-    # lattice pixels counted by their share of fruit: fruit_pixels.py) are at least `min_seen_fruit_share`
-    # of the whole fruit's image, so that a box on something of a fruit's size but not its colour (sunlit
-    # soil) does not count. It is the same quarter of the disc, a little higher because this measure
-    # reads above the true visible share (it takes the nominal radius and counts residual rim colour).
-    # Needs the images; without them the box alone decides.
+    # A landmark counts once the flight has shown it as a fruit (evidence.py): its views pin its centre
+    # down to within `max_position_sigma_radii` of the fruit radius (one standard deviation), most of
+    # them hold fruit colour and boxes of one fruit's size. 0.75 was chosen on tuning flights (seeds
+    # 0-3, see the commit); 0.5 lost must-count fruit seen from a short stretch of the path, 1.0 let
+    # through landmarks placed between two fruit. The colour test needs the images (`fruit_colour`);
+    # without them it passes.
+    max_position_sigma_radii: float = 0.75
     fruit_colour: bool = True
-    min_seen_fruit_share: float = 0.30
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
     pose_slack_ns: int = 50_000_000  # frames this far outside the odometry's span still get a pose
 
@@ -184,22 +178,19 @@ def _triangulate(
     return obs, map_without_poses(obs, intrinsics, workdir, cfg.triangulation)
 
 
-def _fruit(landmarks: Landmarks, cfg: CountConfig) -> tuple[Clusters, int]:
-    """Landmarks clustered into fruit, kept if seen well enough; and how many were only glimpsed."""
+def _fruit(landmarks: Landmarks, cfg: CountConfig) -> tuple[Clusters, dict[str, int]]:
+    """The landmarks the flight showed as fruit (evidence.py), clustered into fruit; and how many
+    landmarks were left out, by reason."""
     if not landmarks.metric:  # unknown scale: no metric neighbourhood, so every landmark stands for one fruit
         k = len(landmarks)
         weights = landmarks.n_obs.astype(float)
-        return Clusters(np.arange(k), landmarks.xyz.copy(), np.ones(k, np.int64), weights), 0
-    clusters = cluster_landmarks(landmarks.xyz, landmarks.n_obs, cfg.fruit_radius_m, cfg.eps_radii)
-    seen = seen_views(
-        clusters,
-        landmarks.seen_share,
-        cfg.min_seen_share,
-        fruit_share=landmarks.fruit_share,
-        min_fruit_share=cfg.min_seen_fruit_share,
-    )
-    glimpsed = int(np.sum(seen < cfg.min_seen_views))  # reported: fruit seen, but never well enough
-    return clusters.subset(seen >= cfg.min_seen_views), glimpsed
+        return Clusters(np.arange(k), landmarks.xyz.copy(), np.ones(k, np.int64), weights), {}
+    ev = fruit_evidence(landmarks, cfg.fruit_radius_m, cfg.max_position_sigma_radii)
+    kept = np.flatnonzero(ev.counted)
+    got = cluster_landmarks(landmarks.xyz[kept], landmarks.n_obs[kept], cfg.fruit_radius_m, cfg.eps_radii)
+    labels = np.full(len(landmarks), -1, np.int64)
+    labels[kept] = got.labels
+    return Clusters(labels, got.centres, got.sizes, got.weights), ev.summary()
 
 
 def _trees(
@@ -250,7 +241,7 @@ def count_flight(
     progress("triangulation", 1, 1)
 
     t3 = time.perf_counter()
-    clusters, glimpsed = _fruit(landmarks, cfg)
+    clusters, left_out = _fruit(landmarks, cfg)
     timings["clustering"] = time.perf_counter() - t3
 
     fruit_tree, per_tree = _trees(flight, clusters, landmarks.metric, cfg)
@@ -260,7 +251,7 @@ def count_flight(
     stats["track_keys"] = int(len({k for o in obs for k in o.keys}))
     stats["images"] = int(len(obs))
     stats["fruit_colour"] = fruit_px is not None  # whether views were also judged by their fruit pixels
-    stats["glimpsed_not_counted"] = glimpsed
+    stats["landmarks_not_counted"] = left_out  # by the first test of evidence.py each failed
     if passed.bands:  # the rows of each camera's frames the detector ran on (None: whole frames)
         stats["detector_rows"] = {cam: None if b is None else list(b) for cam, b in passed.bands.items()}
     return CountResult(

@@ -107,6 +107,9 @@ class Landmarks:
     # whole fruit's image (NaN where the frame's fruit pixels were not measured)
     seen_share: list[np.ndarray] = field(default_factory=list)
     fruit_share: list[np.ndarray] = field(default_factory=list)
+    # (L,) with poses, how well the views pin each landmark down: the largest standard deviation of its
+    # position (m), from the geometry of its views and the box centres' scatter (`_position_sigmas`)
+    position_sigma_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -516,6 +519,8 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
     rec, pids = solver.backend.model([(x, c["obs"]) for x, c in kept], err[keep])
     shares = [_seen_shares(views, x, c["obs"], solver.box_angles, solver.fruit_sr, cfg.fruit_radius_m)
               for x, c in kept]  # fmt: skip
+    sigma_m, scatter_px = _position_sigmas(views, [(x, c["obs"], c["prior"]) for x, c in kept], solver.prior)
+    stats = dict(stats, box_centre_sigma_px=round(scatter_px, 4))
     return Landmarks(
         np.array([x for x, _ in kept], dtype=np.float64).reshape(-1, 3),
         [c["keys"][0] for _, c in kept],
@@ -529,7 +534,47 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
         dict(stats, landmarks=len(kept)),
         [box for box, _ in shares],
         [fruit for _, fruit in shares],
+        sigma_m,
     )
+
+
+def _position_sigmas(
+    views, points: list[tuple[np.ndarray, list[Obs], bool]], prior: _DepthPrior
+) -> tuple[np.ndarray, float]:
+    """Per point (xyz, observations, placed by the depth prior), the largest standard deviation of its
+    position (m); and the flight's box-centre scatter (px).
+
+    The information of a point is sum J^T J / s^2 over its views (J: how its projection moves with it),
+    and for a point the depth prior placed, the prior's on its mean log depth. The scatter s is the
+    flight's own, the median over the points of their residual scale sqrt(sum r^2 / (2n - 3)), or a
+    point's own where that is larger (a track that mixes two fruit, or poses that disagree along it,
+    fits no one point): the a-posteriori variance of a least-squares fit. Rays that meet at a narrow
+    angle leave the depth loose; many views from far apart pin it down."""
+    rows = []
+    for xyz, obs, _ in points:
+        jac, res = [], []
+        for image_id, idx in obs:
+            p = views.pose(image_id)
+            x, y, z = p[:, :3] @ xyz + p[:, 3]
+            fx, fy = views.focal(views.camera_id(image_id))
+            jac.append(np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]]) @ p[:, :3])
+            uv = views.project(image_id, xyz)
+            miss = np.inf if uv is None else np.asarray(uv) - views.uv(image_id, idx)
+            res.append(float(np.sum(np.square(miss))))
+        dof = max(2 * len(obs) - 3, 1)
+        rows.append((np.concatenate(jac), float(np.sqrt(np.sum(res) / dof))))
+    own = np.array([r for _, r in rows])
+    strong = [r for (_, r), (_, _, from_prior) in zip(rows, points) if not from_prior and np.isfinite(r)]
+    scatter = float(np.median(strong)) if strong else 1.0
+    out = np.full(len(points), np.inf)
+    for k, ((jac, _), (xyz, obs, from_prior)) in enumerate(zip(rows, points)):
+        info = jac.T @ jac / max(scatter, own[k]) ** 2
+        if from_prior:  # the prior's residual (mean log depth - its target) / sigma_log, differentiated
+            g = np.mean([views.pose(i)[2, :3] / views.depth(i, xyz) for i, _ in obs], axis=0)
+            info = info + np.outer(g, g) / prior.sigma_log**2
+        w = np.linalg.eigvalsh(info)
+        out[k] = float(1.0 / np.sqrt(w[0])) if w[0] > 0 and np.isfinite(own[k]) else np.inf
+    return out, scatter
 
 
 def _seen_shares(

@@ -187,8 +187,9 @@ def main(args: argparse.Namespace) -> int:
     paths = write_outputs(result, args.out, flight, extra)
     summary = json.loads(paths["count"].read_text())
     line = f"{summary['count']} fruit on {len(flight.trees)} trees from {summary['frames']} frames"
-    if summary["stats"].get("glimpsed_not_counted"):
-        line += f" ({summary['stats']['glimpsed_not_counted']} more only glimpsed, not counted)"
+    left_out = sum(summary["stats"].get("landmarks_not_counted", {}).values())
+    if left_out:
+        line += f" ({left_out} landmarks shown too little to count)"
     print(line)
     if truth is not None:
         print(band_line(extra["score"]))
