@@ -1,7 +1,7 @@
 """Counting in simulation, end to end: rendered fruit truth as an ideal detector, true odometry.
 
 (a) one small orange tree with 12 fruit, two short passes: exactly 12, precision and recall 1 (CI).
-(b) a row of 5 trees (slow, seeds 0, 1 and 2): within 5%, tree right >= 90%.
+(b) a row of 5 trees (slow, seeds 0, 1 and 2): in the fair scorer's band on every tree, tree right >= 90%.
 Counting gets a FlightData only; the fruit table is used for scoring and a test deletes it.
 """
 
@@ -19,10 +19,11 @@ from actors.messages import FruitCount, RgbFrame
 from actors.reconstruction.actor import ReconstructionActor
 from actors.reconstruction.count import CountConfig, count_flight
 from actors.reconstruction.flight_log import save_flight_dir
-from actors.reconstruction.score import score, visible_truth
+from actors.reconstruction.score import score, score_flight, visible_truth
 from actors.reconstruction.triangulate import TriangulationConfig
 from actors.recorder.mcap_writer import McapLogWriter
 from canopy.cli import main
+from canopy.scoring import DEFAULT_DEPTH_OF_VIEW_M, band_line
 from runtime import Actor, Graph, Input, Policy, SimClock
 from sim.species import ORANGE
 
@@ -151,15 +152,19 @@ def test_reconstruction_actor_counts_the_flight_from_its_log(small_flight, tmp_p
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_row_of_five_trees(seed):
-    """(b): within 5% of the truth, tree right for >= 90% of matched fruit. Fruit seen in a few frames at a
-    narrow angle get their depth from the box size (a prior), which puts them on the right tree and in the
-    count but often outside the 2-radius match gate, so precision and recall are held to 0.8."""
+    """(b), scored fairly: the count within [must, must + either way] in total and on every tree,
+    precision and recall 0.95 (seeds 0-2 read 0.97-1.0 and 1.0), the tree right for >= 90% of matched
+    fruit. Fruit seen in a few frames at a narrow angle are placed too loosely to count."""
     sim = row_of_five_flight(seed, 256, 192, STEP_M)
     result = count_flight(sim.flight, ORANGE_COUNT)
-    s = _score(sim, result)
-    print(f"seed {seed}: count {result.count}, {s}")
-    assert abs(s["error_pct"]) <= 5.0 and s["precision"] >= 0.8 and s["recall"] >= 0.8
-    assert s["tree_accuracy"] >= 0.9
+    trees = [t.tree_id for t in sim.flight.trees]
+    depth = DEFAULT_DEPTH_OF_VIEW_M  # the rig's cameras'
+    s = score_flight(result.fruit_xyz, result.fruit_tree, sim.frame_truth, sim.table, depth, tree_ids=trees)
+    w = s["world"]
+    print(f"seed {seed}: {band_line(s)}; world precision {w['precision']:.3f}, recall {w['recall']:.3f}")
+    assert s["in_band"] and s["trees_in_band"] == s["trees"] == 5
+    assert w["precision"] >= 0.95 and w["recall"] >= 0.95
+    assert s["errors"]["wrong_tree"] <= 0.1 * (w["matched_must"] + w["matched_either_way"])
 
 
 def test_canopy_count_checks_out_and_truth_before_counting(small_flight, tmp_path, capsys):

@@ -11,6 +11,7 @@ from actors.messages import CameraIntrinsics, Odometry
 from actors.poses import PoseTrack
 from actors.reconstruction.assign import assign_trees
 from actors.reconstruction.cluster import cluster_landmarks
+from actors.reconstruction.count import CountConfig
 from actors.reconstruction.evidence import REASONS, fruit_evidence
 from actors.reconstruction.score import FruitTable, score, visible_truth
 from actors.reconstruction.triangulate import (
@@ -33,9 +34,11 @@ def project(points, wc):
 
 
 def scene(
-    points, n_frames=20, step=0.1, noise_px=0.5, seed=0, key_of=None, poses=True, wobble=0.0, radius_m=None
-):
-    """Frames past the points; boxes 20 px, or the size a fruit of `radius_m` has at its depth."""
+    points, n_frames=20, step=0.1, noise_px=0.5, seed=0, key_of=None, poses=True, wobble=0.0, radius_m=None,
+    noise_radii=None,
+):  # fmt: skip
+    """Frames past the points; boxes 20 px, or the size a fruit of `radius_m` has at its depth. Box
+    centres scatter by `noise_px`, or by `noise_radii` of the fruit's radius in the image."""
     rng = np.random.default_rng(seed)
     frames = []
     for k in range(n_frames):
@@ -50,10 +53,11 @@ def scene(
         depth = (points[idx] - wc[:3, 3]) @ wc[:3, 2]
         size = np.full(len(idx), 20.0) if radius_m is None else 2 * radius_m * INTR.fx / depth
         wh = None if radius_m is None else 2 * radius_m * np.stack([INTR.fx / depth, INTR.fy / depth], 1)
+        spread = noise_px if noise_radii is None else noise_radii * size[:, None] / 2
         frames.append(
             FrameObservations(
                 f"f{k}", "cam", np.linalg.inv(wc) if poses else None, keys,
-                uv[idx] + rng.normal(0, noise_px, (len(idx), 2)), size, wh,
+                uv[idx] + rng.normal(0, 1.0, (len(idx), 2)) * spread, size, wh,
             )
         )  # fmt: skip
     return frames
@@ -153,22 +157,25 @@ def test_two_boxes_on_one_fruit_join_and_touching_fruit_stay_apart():
 
 def test_position_sigma_is_the_landmarks_spread_under_box_noise():
     """The reported sigma (the largest standard deviation of a landmark's position, from its views'
-    geometry and the flight's box-centre scatter) against the truth: over noise draws, each point's
-    error along its loosest direction (depth, seen from the side) has about that spread."""
+    geometry and the box centres' scatter the flight shows) against the truth: box centres stray by a
+    tenth of the fruit's radius in the image, and over noise draws each point's error (along its
+    loosest direction, depth, seen from the side) has about that spread."""
     rng = np.random.default_rng(1)
     pts = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (15, 3))
+    cfg = TriangulationConfig(fruit_radius_m=0.04)
     err, sig = [], []
     for seed in range(12):
-        lm = triangulate_known_poses(scene(pts, noise_px=1.0, seed=seed), {"cam": INTR})
+        frames = scene(pts, seed=seed, radius_m=0.04, noise_radii=0.1)
+        lm = triangulate_known_poses(frames, {"cam": INTR}, cfg)
         assert len(lm) == 15
         order = [key[1] for key in lm.keys]
         err.append(np.linalg.norm(lm.xyz - pts[order], axis=1))
         sig.append(lm.position_sigma_m)
-        assert 0.7 < lm.stats["box_centre_sigma_px"] < 1.3  # the flight's own scatter: the noise drawn
+        assert 0.08 < lm.stats["box_centre_scatter_radii"] < 0.12  # the flight's own: the noise drawn
     err, sig = np.array(err), np.array(sig)
     ratio = np.sqrt(np.mean(err**2, axis=0)) / sig.mean(axis=0)  # per point over the draws
     assert 0.8 < np.median(ratio) < 1.3, ratio  # the error's other axes add a little to its norm
-    assert np.all(sig < 0.03)  # 1 px at 3-4.5 m over a 2 m stretch of path: one to three centimetres
+    assert np.all(sig < 0.02)  # a tenth of the radius (0.6-0.9 px) over a 2 m stretch of path
 
 
 def test_a_fruit_counts_once_its_views_pin_it_down():
@@ -183,7 +190,7 @@ def test_a_fruit_counts_once_its_views_pin_it_down():
     frames = base + [FrameObservations("s" + f.name, *astuple_tail(f)) for f in short]
     lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=0.04))
     assert len(lm) == 11
-    ev = fruit_evidence(lm, 0.04, 0.75)
+    ev = fruit_evidence(lm, 0.04, CountConfig().max_position_sigma_radii)
     short_one = [key[1] == 50 for key in lm.keys]
     assert ev.counted.tolist() == [not s for s in short_one]
     assert lm.position_sigma_m[short_one][0] > 0.1 and lm.position_sigma_m[~np.array(short_one)].max() < 0.01
@@ -211,7 +218,7 @@ def test_a_view_shows_no_more_of_a_fruit_than_its_fruit_pixels():
     np.testing.assert_allclose(fruit[0], 1.0, atol=0.05)
     np.testing.assert_allclose(fruit[1], 0.1, atol=0.01)
     np.testing.assert_allclose(fruit[2], 0.0)
-    ev = fruit_evidence(lm, r, 0.75)
+    ev = fruit_evidence(lm, r, CountConfig().max_position_sigma_radii)
     got = {k[1]: (bool(c), int(why)) for k, c, why in zip(lm.keys, ev.counted, ev.reason)}
     assert got == {0: (True, -1), 1: (True, -1), 2: (False, REASONS.index("not_fruit_coloured"))}
 
@@ -231,7 +238,7 @@ def test_a_box_over_a_bunch_is_not_one_fruit():
     lm = triangulate_known_poses(
         _edit(scene(pts, radius_m=r), bunch), {"cam": INTR}, TriangulationConfig(fruit_radius_m=r)
     )
-    ev = fruit_evidence(lm, r, 0.75)
+    ev = fruit_evidence(lm, r, CountConfig().max_position_sigma_radii)
     why = {k[1]: int(w) for k, w in zip(lm.keys, ev.reason)}
     assert why == {**{i: -1 for i in range(8)}, 8: REASONS.index("not_one_fruit")}
 

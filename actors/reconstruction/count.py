@@ -47,13 +47,12 @@ class CountConfig:
     tracker: ByteTrackConfig = FRUIT_TRACKING  # see multi_camera.py
     nested_share: float | None = FRUIT_NESTED_SHARE  # None: nested boxes are not merged
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
-    # A landmark counts once the flight has shown it as a fruit (evidence.py): its views pin its centre
-    # down to within `max_position_sigma_radii` of the fruit radius (one standard deviation), most of
-    # them hold fruit colour and boxes of one fruit's size. 0.75 was chosen on tuning flights (seeds
-    # 0-3, see the commit); 0.5 lost must-count fruit seen from a short stretch of the path, 1.0 let
-    # through landmarks placed between two fruit. The colour test needs the images (`fruit_colour`);
-    # without them it passes.
-    max_position_sigma_radii: float = 0.75
+    # A landmark counts once the flight has shown it as a fruit (evidence.py): two standard deviations
+    # of its centre within the fruit's radius (`max_position_sigma_radii` 0.5), most views holding fruit
+    # colour and boxes of one fruit's size. Chosen on tuning flights: looser let through landmarks
+    # placed between two fruit or along the rays of one, tighter lost fruit seen from a short stretch of
+    # the path. The colour test needs the images (`fruit_colour`); without them it passes.
+    max_position_sigma_radii: float = 0.5
     fruit_colour: bool = True
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
     pose_slack_ns: int = 50_000_000  # frames this far outside the odometry's span still get a pose

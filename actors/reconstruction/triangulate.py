@@ -519,8 +519,10 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
     rec, pids = solver.backend.model([(x, c["obs"]) for x, c in kept], err[keep])
     shares = [_seen_shares(views, x, c["obs"], solver.box_angles, solver.fruit_sr, cfg.fruit_radius_m)
               for x, c in kept]  # fmt: skip
-    sigma_m, scatter_px = _position_sigmas(views, [(x, c["obs"], c["prior"]) for x, c in kept], solver.prior)
-    stats = dict(stats, box_centre_sigma_px=round(scatter_px, 4))
+    sigma_m, scatter = _position_sigmas(
+        views, [(x, c["obs"], c["prior"]) for x, c in kept], solver.prior, cfg.fruit_radius_m
+    )
+    stats = dict(stats, box_centre_scatter_radii=round(scatter, 4))
     return Landmarks(
         np.array([x for x, _ in kept], dtype=np.float64).reshape(-1, 3),
         [c["keys"][0] for _, c in kept],
@@ -539,17 +541,19 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
 
 
 def _position_sigmas(
-    views, points: list[tuple[np.ndarray, list[Obs], bool]], prior: _DepthPrior
+    views, points: list[tuple[np.ndarray, list[Obs], bool]], prior: _DepthPrior, radius_m: float
 ) -> tuple[np.ndarray, float]:
     """Per point (xyz, observations, placed by the depth prior), the largest standard deviation of its
-    position (m); and the flight's box-centre scatter (px).
+    position (m); and the flight's box-centre scatter, as a share of the fruit's radius in the image.
 
-    The information of a point is sum J^T J / s^2 over its views (J: how its projection moves with it),
-    and for a point the depth prior placed, the prior's on its mean log depth. The scatter s is the
-    flight's own, the median over the points of their residual scale sqrt(sum r^2 / (2n - 3)), or a
-    point's own where that is larger (a track that mixes two fruit, or poses that disagree along it,
-    fits no one point): the a-posteriori variance of a least-squares fit. Rays that meet at a narrow
-    angle leave the depth loose; many views from far apart pin it down."""
+    The centre of a box on a fruit strays from the fruit's projection by a share of the fruit's image
+    (more of it is hidden in one view than in the next), so each view's scatter is s times the radius
+    the fruit has in it, f r / z. The information of a point is then sum J^T J / (s f r / z)^2 over its
+    views (J: how its projection moves with it), plus, for a point the depth prior placed, the prior's
+    on its mean log depth. s is the flight's own: the median over the points of their residual scale,
+    sqrt(sum (residual z / f r)^2 / (2n - 3)), or a point's own where that is larger (a track that
+    mixes two fruit, or poses that disagree along it, fits no one point): the a-posteriori variance of
+    a least-squares fit. Few views, or rays that meet at a narrow angle, leave the depth loose."""
     rows = []
     for xyz, obs, _ in points:
         jac, res = [], []
@@ -557,10 +561,12 @@ def _position_sigmas(
             p = views.pose(image_id)
             x, y, z = p[:, :3] @ xyz + p[:, 3]
             fx, fy = views.focal(views.camera_id(image_id))
-            jac.append(np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]]) @ p[:, :3])
+            rho = np.sqrt(fx * fy) * radius_m / z  # the fruit's radius in the image (px)
+            j = np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]]) @ p[:, :3]
+            jac.append(j / rho)
             uv = views.project(image_id, xyz)
             miss = np.inf if uv is None else np.asarray(uv) - views.uv(image_id, idx)
-            res.append(float(np.sum(np.square(miss))))
+            res.append(float(np.sum(np.square(miss))) / rho**2)
         dof = max(2 * len(obs) - 3, 1)
         rows.append((np.concatenate(jac), float(np.sqrt(np.sum(res) / dof))))
     own = np.array([r for _, r in rows])
