@@ -153,7 +153,7 @@ def test_reconstruction_actor_counts_the_flight_from_its_log(small_flight, tmp_p
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_row_of_five_trees(seed):
     """(b), scored fairly: the count within [must, must + either way] in total and on every tree,
-    precision and recall 0.95 (seeds 0-2 read 0.97-1.0 and 1.0), the tree right for >= 90% of matched
+    precision and recall 0.95 (seeds 0-2 read 1.0 and 1.0), the tree right for >= 90% of matched
     fruit. Fruit seen in a few frames at a narrow angle are placed too loosely to count."""
     sim = row_of_five_flight(seed, 256, 192, STEP_M)
     result = count_flight(sim.flight, ORANGE_COUNT)

@@ -178,17 +178,23 @@ def test_position_sigma_is_the_landmarks_spread_under_box_noise():
     assert np.all(sig < 0.02)  # a tenth of the radius (0.6-0.9 px) over a 2 m stretch of path
 
 
+def _ten_far_and_one_short() -> list[FrameObservations]:
+    """Ten fruit (4 cm) seen over 20 frames 10 cm apart, and an eleventh (key 50) at 3.5 m seen only in 3
+    more frames 1 cm apart, with box sizes from its true depth."""
+    rng = np.random.default_rng(3)
+    far = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (10, 3))
+    base = scene(far, n_frames=20, radius_m=0.04)
+    short = scene(np.array([[-0.9, 3.5, 1.2]]), n_frames=3, step=0.01, radius_m=0.04, key_of=lambda i, k: 50)
+    return base + [FrameObservations("s" + f.name, *astuple_tail(f)) for f in short]
+
+
 def test_a_fruit_counts_once_its_views_pin_it_down():
     """Fruit seen from a 2 m stretch of the path are located to millimetres and count. One seen in 3
     frames 1 cm apart gets a landmark (the depth prior places it from its box sizes) but its depth is
     loose by the prior's spread, decimetres: it might be any fruit along those rays, so it does not."""
-    rng = np.random.default_rng(3)
-    far = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (10, 3))
-    near = np.array([[-0.9, 3.5, 1.2]])
-    base = scene(far, n_frames=20, radius_m=0.04)
-    short = scene(near, n_frames=3, step=0.01, radius_m=0.04, key_of=lambda i, k: 50)
-    frames = base + [FrameObservations("s" + f.name, *astuple_tail(f)) for f in short]
-    lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=0.04))
+    lm = triangulate_known_poses(
+        _ten_far_and_one_short(), {"cam": INTR}, TriangulationConfig(fruit_radius_m=0.04)
+    )
     assert len(lm) == 11
     ev = fruit_evidence(lm, 0.04, CountConfig().max_position_sigma_radii)
     short_one = [key[1] == 50 for key in lm.keys]
@@ -292,13 +298,7 @@ def test_depth_prior_places_low_parallax_tracks():
     Ten well-seen fruit calibrate the size-depth relation; the eleventh is seen in 3 frames 1 cm apart.
     Without the prior it is dropped (rays too parallel); with it, it lands within 10% of its depth.
     """
-    rng = np.random.default_rng(3)
-    far = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (10, 3))
-    near = np.array([[-0.9, 3.5, 1.2]])
-    base = scene(far, n_frames=20, radius_m=0.04)
-    # the last fruit only in 3 more frames 1 cm apart: box sizes from its true depth
-    short = scene(near, n_frames=3, step=0.01, radius_m=0.04, key_of=lambda i, k: 50)
-    frames = base + [FrameObservations("s" + f.name, *astuple_tail(f)) for f in short]
+    frames = _ten_far_and_one_short()
     cfg = TriangulationConfig(fruit_radius_m=0.04)
     lm = triangulate_known_poses(frames, {"cam": INTR}, cfg)
     assert len(lm) == 11 and lm.stats["depth_prior"] == 1
