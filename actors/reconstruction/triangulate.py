@@ -612,9 +612,11 @@ def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lamb
     `solve(obs)` gives (xyz, inlier obs, whether the depth prior placed it) or None.
 
     Two candidates nearer than `search_m` (or the reach of a depth-prior candidate, which is uncertain
-    along its rays) are joined, nearest pairs first, when one point explains all their observations.
-    In a frame that both saw, each box must fit: two boxes on one fruit (its halves either side of a
-    leaf) are close enough for that, two fruit side by side are not. Returns the number of joins;
+    along its rays) are joined, nearest pairs first, when one point explains all their observations:
+    nearly all of each one's (a long fragment's share must not hide a short one that does not fit:
+    a fruit watched from a hover, joined to the rays of another fruit). In a frame that both saw, each
+    box must fit: two boxes on one fruit (its halves either side of a leaf) are close enough for that,
+    two fruit side by side are not. Returns the number of joins;
     `cands` is edited in place.
     """
     joins = 0
@@ -636,10 +638,11 @@ def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lamb
             a, b = cands[i], cands[j]
             shared = frozenset({im for im, _ in a["obs"]} & {im for im, _ in b["obs"]})
             union = sorted(a["obs"] + b["obs"])
-            attempt = (tuple(union), shared)
+            attempt = (tuple(sorted(a["obs"])), tuple(sorted(b["obs"])))
             if attempt not in tried:
                 got = solve(union)
-                fit = got is not None and len(got[1]) >= len(union) and fits(got[0], union, shared)
+                fit = got is not None and len(got[1]) >= len(union)
+                fit = fit and all(fits(got[0], side["obs"], shared) for side in (a, b))
                 tried[attempt] = got if fit else None
             got = tried[attempt]
             if got is None:
