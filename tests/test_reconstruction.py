@@ -163,6 +163,9 @@ def test_position_sigma_is_the_landmarks_spread_under_box_noise():
     rng = np.random.default_rng(1)
     pts = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (15, 3))
     cfg = TriangulationConfig(fruit_radius_m=0.04)
+    # the noise drawn, in pixels: a tenth of each fruit's radius in the image (its depth is y, seen from
+    # the side), per axis
+    drawn_px = np.median(0.1 * INTR.fx * 0.04 / pts[:, 1])
     err, sig = [], []
     for seed in range(12):
         frames = scene(pts, seed=seed, radius_m=0.04, noise_radii=0.1)
@@ -171,7 +174,8 @@ def test_position_sigma_is_the_landmarks_spread_under_box_noise():
         order = [key[1] for key in lm.keys]
         err.append(np.linalg.norm(lm.xyz - pts[order], axis=1))
         sig.append(lm.position_sigma_m)
-        assert 0.08 < lm.stats["box_centre_scatter_radii"] < 0.12  # the flight's own: the noise drawn
+        # the flight's own residual scale, in units of the 1 px box-centre floor: the noise drawn
+        assert 0.8 < lm.stats["residual_scale"] / (drawn_px / cfg.reproj_sigma_px) < 1.25
     err, sig = np.array(err), np.array(sig)
     ratio = np.sqrt(np.mean(err**2, axis=0)) / sig.mean(axis=0)  # per point over the draws
     assert 0.8 < np.median(ratio) < 1.3, ratio  # the error's other axes add a little to its norm

@@ -310,6 +310,12 @@ class _DepthPrior:
         self.scale = 1.0
         self.sigma_log = float(np.hypot(cfg.fruit_radius_cv, 0.2))  # uncalibrated: radius and box spread
         self.calibration_tracks = 0
+        # a whole fruit's box against 2 r / z: per track its largest (the view that showed most of it)
+        self.whole_scale = 1.0
+
+    def _largest(self, xyz: np.ndarray, obs: list[Obs]) -> float | None:
+        vals = [self.views.depth(i, xyz) * self.angular[(i, j)] for i, j in obs]
+        return float(np.log(max(vals))) if vals and min(vals) > 0 else None
 
     def _stat(self, xyz: np.ndarray, obs: list[Obs]) -> float | None:
         vals = []
@@ -330,6 +336,8 @@ class _DepthPrior:
         med = float(np.median(logs))
         self.scale = float(np.exp(med))
         self.sigma_log = float(max(1.4826 * np.median(np.abs(logs - med)), self.cfg.fruit_radius_cv))
+        largest = [v for v in (self._largest(x, o) for x, o in tracks) if v is not None]
+        self.whole_scale = float(np.exp(np.median(largest) - np.log(2.0 * self.cfg.fruit_radius_m)))
 
     def mean_depth(self, xyz: np.ndarray, obs: list[Obs]) -> float:
         return float(np.mean([self.views.depth(i, xyz) for i, _ in obs]))
@@ -512,6 +520,10 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
     xyz = [c["xyz"] for c in strong]
     if cfg.bundle_adjust and strong:
         xyz = solver.backend.refine([(c["xyz"], c["obs"]) for c in strong])
+    model = _CentreModel(views, solver.box_angles, 2.0 * cfg.fruit_radius_m * solver.prior.whole_scale,
+                         cfg.reproj_sigma_px)  # fmt: skip
+    if cfg.bundle_adjust:  # then weighted by how much of the fruit each view showed
+        xyz = [model.refine(x, c["obs"]) for x, c in zip(xyz, strong)]
     points = list(zip(xyz, strong)) + [(c["xyz"], c) for c in cands if c["prior"]]
     keep, err, ang = _judge(views, [(x, c["obs"]) for x, c in points], cfg, solver.tol_1m,
                             [c["prior"] for _, c in points])  # fmt: skip
@@ -519,10 +531,10 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
     rec, pids = solver.backend.model([(x, c["obs"]) for x, c in kept], err[keep])
     shares = [_seen_shares(views, x, c["obs"], solver.box_angles, solver.fruit_sr, cfg.fruit_radius_m)
               for x, c in kept]  # fmt: skip
-    sigma_m, scatter = _position_sigmas(
-        views, [(x, c["obs"], c["prior"]) for x, c in kept], solver.prior, cfg.fruit_radius_m
-    )
-    stats = dict(stats, box_centre_scatter_radii=round(scatter, 4))
+    placed = [(x, c["obs"], c["prior"]) for x, c in kept]
+    sigma_m, scatter = _position_sigmas(views, placed, solver.prior, model)
+    whole = round(solver.prior.whole_scale, 4)
+    stats = dict(stats, residual_scale=round(scatter, 4), whole_fruit_scale=whole)
     return Landmarks(
         np.array([x for x, _ in kept], dtype=np.float64).reshape(-1, 3),
         [c["keys"][0] for _, c in kept],
@@ -540,46 +552,100 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
     )
 
 
+def _linearise(views, xyz: np.ndarray, obs: list[Obs]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The point's reprojection residuals (projection - box centre, px; (2n,)) and how they move with
+    it ((2n, 3), the pinhole's derivative); None if it is at or behind a camera that saw it."""
+    jac, res = [], []
+    for image_id, idx in obs:
+        p = views.pose(image_id)
+        x, y, z = p[:, :3] @ xyz + p[:, 3]
+        uv = views.project(image_id, xyz) if z > 0 else None
+        if uv is None:
+            return None
+        fx, fy = views.focal(views.camera_id(image_id))
+        jac.append(np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]]) @ p[:, :3])
+        res.append(np.asarray(uv) - views.uv(image_id, idx))
+    return np.concatenate(res), np.concatenate(jac)
+
+
+class _CentreModel:
+    """How far a box centre may lie from its fruit's projection, per view and axis (px).
+
+    A box spans the visible part of a fruit. Where it is narrower than the whole fruit's image would be
+    at the point's depth, the fruit's centre lies anywhere in an interval as long as the difference,
+    around the box centre: a uniform spread, variance length^2 / 12, added to the box-centre noise
+    `floor_px`. Whole fruit size: the depth prior's `whole_scale` (the flight's own boxes, from the view
+    of each well-triangulated track that showed most of it). A box cut by the frame's edge or by a leaf
+    is thus told apart from one on the whole fruit, which places the point."""
+
+    def __init__(self, views, box_angles: dict, whole_at_1m_rad: float, floor_px: float) -> None:
+        self.views, self.box_angles, self.whole, self.floor = views, box_angles, whole_at_1m_rad, floor_px
+
+    def sigmas(self, xyz: np.ndarray, obs: list[Obs]) -> np.ndarray:
+        out = []
+        for key in obs:
+            z = max(self.views.depth(key[0], xyz), 1e-6)
+            fx, fy = self.views.focal(self.views.camera_id(key[0]))
+            w, h = self.box_angles[key]
+            hidden = np.array([max(self.whole / z - w, 0.0) * fx, max(self.whole / z - h, 0.0) * fy])
+            out.append(np.sqrt(self.floor**2 + hidden**2 / 12.0))
+        return np.concatenate(out)
+
+    def refine(self, xyz: np.ndarray, obs: list[Obs], steps: int = 5) -> np.ndarray:
+        """Gauss-Newton on the residuals weighted by their spread, from `xyz` (kept if a step fails)."""
+        x = np.asarray(xyz, np.float64)
+        for _ in range(steps):
+            got = _linearise(self.views, x, obs)
+            if got is None:
+                return np.asarray(xyz, np.float64)
+            res, jac = got
+            w = 1.0 / self.sigmas(x, obs) ** 2
+            h = jac.T @ (jac * w[:, None])
+            if np.linalg.cond(h) > 1e12:
+                return np.asarray(xyz, np.float64)
+            step = -np.linalg.solve(h, jac.T @ (w * res))
+            x = x + step
+            if np.linalg.norm(step) < 1e-5:
+                break
+        return x if _linearise(self.views, x, obs) is not None else np.asarray(xyz, np.float64)
+
+
 def _position_sigmas(
-    views, points: list[tuple[np.ndarray, list[Obs], bool]], prior: _DepthPrior, radius_m: float
+    views, points: list[tuple[np.ndarray, list[Obs], bool]], prior: _DepthPrior, model: _CentreModel
 ) -> tuple[np.ndarray, float]:
     """Per point (xyz, observations, placed by the depth prior), the largest standard deviation of its
-    position (m); and the flight's box-centre scatter, as a share of the fruit's radius in the image.
+    position (m); and the flight's residual scale.
 
-    The centre of a box on a fruit strays from the fruit's projection by a share of the fruit's image
-    (more of it is hidden in one view than in the next), so each view's scatter is s times the radius
-    the fruit has in it, f r / z. The information of a point is then sum J^T J / (s f r / z)^2 over its
-    views (J: how its projection moves with it), plus, for a point the depth prior placed, the prior's
-    on its mean log depth. s is the flight's own: the median over the points of their residual scale,
-    sqrt(sum (residual z / f r)^2 / (2n - 3)), or a point's own where that is larger (a track that
-    mixes two fruit, or poses that disagree along it, fits no one point): the a-posteriori variance of
-    a least-squares fit. Few views, or rays that meet at a narrow angle, leave the depth loose."""
+    The information of a point is sum J^T J / sigma^2 over its views (J: how its projection moves with
+    it; sigma: `model`'s spread of each box centre), plus, for a point the depth prior placed, the
+    prior's on its mean log depth. It is divided by the square of the residual scale: the flight's own
+    (the median over the well-triangulated points of sqrt(chi^2 / (2n - 3))), or a point's own where
+    that is larger (a track that mixes two fruit fits no one point): the a-posteriori variance of a
+    least-squares fit. Few views, rays that meet at a narrow angle, or views that showed little of the
+    fruit leave it loose."""
     rows = []
     for xyz, obs, _ in points:
-        jac, res = [], []
-        for image_id, idx in obs:
-            p = views.pose(image_id)
-            x, y, z = p[:, :3] @ xyz + p[:, 3]
-            fx, fy = views.focal(views.camera_id(image_id))
-            rho = np.sqrt(fx * fy) * radius_m / z  # the fruit's radius in the image (px)
-            j = np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]]) @ p[:, :3]
-            jac.append(j / rho)
-            uv = views.project(image_id, xyz)
-            miss = np.inf if uv is None else np.asarray(uv) - views.uv(image_id, idx)
-            res.append(float(np.sum(np.square(miss))) / rho**2)
+        got = _linearise(views, xyz, obs)
+        if got is None:
+            rows.append((None, np.inf))
+            continue
+        res, jac = got
+        sig = model.sigmas(xyz, obs)
         dof = max(2 * len(obs) - 3, 1)
-        rows.append((np.concatenate(jac), float(np.sqrt(np.sum(res) / dof))))
+        rows.append((jac / sig[:, None], float(np.sqrt(np.sum((res / sig) ** 2) / dof))))
     own = np.array([r for _, r in rows])
     strong = [r for (_, r), (_, _, from_prior) in zip(rows, points) if not from_prior and np.isfinite(r)]
     scatter = float(np.median(strong)) if strong else 1.0
     out = np.full(len(points), np.inf)
     for k, ((jac, _), (xyz, obs, from_prior)) in enumerate(zip(rows, points)):
+        if jac is None:
+            continue
         info = jac.T @ jac / max(scatter, own[k]) ** 2
         if from_prior:  # the prior's residual (mean log depth - its target) / sigma_log, differentiated
             g = np.mean([views.pose(i)[2, :3] / views.depth(i, xyz) for i, _ in obs], axis=0)
             info = info + np.outer(g, g) / prior.sigma_log**2
         w = np.linalg.eigvalsh(info)
-        out[k] = float(1.0 / np.sqrt(w[0])) if w[0] > 0 and np.isfinite(own[k]) else np.inf
+        out[k] = float(1.0 / np.sqrt(w[0])) if w[0] > 0 else np.inf
     return out, scatter
 
 
