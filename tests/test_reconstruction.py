@@ -121,14 +121,16 @@ def test_fragments_of_a_partly_hidden_fruit_are_joined():
 def test_a_near_fruits_scattered_box_centres_keep_its_landmark():
     """A near fruit (17 px radius) seen through moving gaps in the leaves: box centres scatter 6 px
     about its centre, within its outline. Its mean reprojection error passes the fixed 4 px, but not
-    the tolerance that scales with the fruit's size in the image, so it stays."""
+    the tolerance that scales with the fruit's size in the image, so it stays with most of its views."""
     r = 0.08
     frames = scene(np.array([[0.0, 1.5, 1.0]]), noise_px=6.0, radius_m=r, seed=4)
     lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
     assert len(lm) == 1 and lm.reproj_error_px[0] > 4.0
     assert np.linalg.norm(lm.xyz[0] - [0.0, 1.5, 1.0]) < 0.05
+    assert lm.n_obs[0] >= 15  # of 20: the few beyond its outline's share go
+    # held to a tenth of its radius (2 px), few of its views fit any one point
     fixed = TriangulationConfig(fruit_radius_m=r, merge_radius_share=0.1)
-    assert len(triangulate_known_poses(frames, {"cam": INTR}, fixed)) == 0
+    assert triangulate_known_poses(frames, {"cam": INTR}, fixed).n_obs.sum() <= 5
 
 
 def test_two_boxes_on_one_fruit_join_and_touching_fruit_stay_apart():

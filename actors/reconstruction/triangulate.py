@@ -195,11 +195,15 @@ class _ColmapBackend:
         self.opts.ransac.random_seed = int(cfg.seed)
         self.opts.min_tri_angle = float(np.radians(cfg.min_tri_angle_deg))
 
-    def triangulate(self, obs: list[Obs]):
-        """RANSAC triangulation of these observations -> (xyz, inlier observations) or None."""
+    def triangulate(self, obs: list[Obs], max_error_rad: float | None = None):
+        """RANSAC triangulation of these observations -> (xyz, inlier observations) or None; the inlier
+        threshold is the config's unless `max_error_rad` is given."""
         import pycolmap
 
         rec = self.rec
+        self.opts.ransac.max_error = float(
+            np.radians(self.cfg.ransac_max_error_deg) if max_error_rad is None else max_error_rad
+        )
         images = [rec.image(i) for i, _ in obs]
         uv = np.array([images[k].points2D[j].xy for k, (_, j) in enumerate(obs)])
         res = pycolmap.estimate_triangulation(
@@ -248,8 +252,9 @@ class _CvBackend:
             np.radians(cfg.ransac_max_error_deg), np.radians(cfg.min_tri_angle_deg), int(cfg.seed)
         )
 
-    def triangulate(self, obs: list[Obs]):
-        return ransac_triangulate(self.views, obs, self.opts)
+    def triangulate(self, obs: list[Obs], max_error_rad: float | None = None):
+        opts = self.opts if max_error_rad is None else replace(self.opts, max_error_rad=max_error_rad)
+        return ransac_triangulate(self.views, obs, opts)
 
     def refine(self, points: list[tuple[np.ndarray, list[Obs]]]) -> list[np.ndarray]:
         return [refine_point(self.views, x, o) for x, o in points]
@@ -400,33 +405,67 @@ class _KnownPoseSolver:
         self.prior = _DepthPrior(self.views, angular, cfg)
         self.strong_deg = cfg.prior_below_deg if cfg.depth_prior else 0.0
 
-    def fits(self, xyz: np.ndarray, obs: list[Obs], must: frozenset = frozenset()) -> bool:
-        """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
-        within its tolerance: a share of the fruit's radius as it would look at the point's depth (at
-        least `merge_min_px`). The centre of a box on any visible part of a fruit lies within its
-        outline; a partly hidden fruit's box is small and off its centre, so the tolerance scales with
-        the whole fruit, not with the box."""
+    def fit_mask(self, xyz: np.ndarray, obs: list[Obs]) -> np.ndarray | None:
+        """Per observation, whether it reprojects within its tolerance: a share of the fruit's radius as
+        it would look at the point's depth (at least `merge_min_px`); None if the point is behind a
+        camera. The centre of a box on any visible part of a fruit lies within its outline; a partly
+        hidden fruit's box is small and off its centre, so the tolerance scales with the whole fruit,
+        not with the box."""
         views, cfg = self.views, self.cfg
         good = []
         for image_id, idx in obs:
             uv = views.project(image_id, xyz)
             if uv is None:
-                return False
+                return None
             z = views.depth(image_id, xyz)
             tol = max(cfg.merge_min_px, self.tol_1m[views.camera_id(image_id)] / max(z, 1e-6))
-            ok = np.linalg.norm(np.asarray(uv) - views.uv(image_id, idx)) <= tol
-            if not ok and image_id in must:
-                return False
-            good.append(ok)
-        return sum(good) >= cfg.merge_fit_share * len(obs)
+            good.append(np.linalg.norm(np.asarray(uv) - views.uv(image_id, idx)) <= tol)
+        return np.array(good, dtype=bool)
+
+    def tolerance_rad(self, xyz: np.ndarray, obs: list[Obs]) -> float:
+        """`fit_mask`'s tolerance as an angle, at the point's mean depth over these views."""
+        views, cfg = self.views, self.cfg
+        cams = [views.camera_id(i) for i, _ in obs]
+        z = max(float(np.mean([views.depth(i, xyz) for i, _ in obs])), 1e-6)
+        f = float(np.mean([np.sqrt(np.prod(views.focal(c))) for c in cams]))
+        return max(cfg.merge_min_px, float(np.mean([self.tol_1m[c] for c in cams])) / z) / f
+
+    def fits(self, xyz: np.ndarray, obs: list[Obs], must: frozenset = frozenset()) -> bool:
+        """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
+        within its tolerance (`fit_mask`)."""
+        good = self.fit_mask(xyz, obs)
+        if good is None or any(not ok and image_id in must for ok, (image_id, _) in zip(good, obs)):
+            return False
+        return int(good.sum()) >= self.cfg.merge_fit_share * len(obs)
+
+    def trimmed(self, xyz: np.ndarray, obs: list[Obs], refine, rounds: int = 3):
+        """The point refit (`refine(xyz, obs)`) without the observations it does not explain (a track
+        that began on one fruit and was handed to another: RANSAC's angular threshold, fixed for every
+        depth, can take a few of them in), while `min_observations` remain."""
+        for _ in range(rounds):
+            good = self.fit_mask(xyz, obs)
+            if good is None or good.all() or good.sum() < self.cfg.min_observations:
+                break
+            obs = [o for o, ok in zip(obs, good) if ok]
+            xyz = refine(xyz, obs)
+        return xyz, obs
 
     def angle(self, xyz: np.ndarray, obs: list[Obs]) -> float:
         return _tri_angle_deg(np.array([self.views.centre(i) for i, _ in obs]), xyz)
 
     def solve_strong(self, obs: list[Obs], min_try: int):
         """RANSAC triangulation (tried on `min_try` or more observations) and whether it stands on its
-        own: enough inliers whose rays meet at a wide enough angle."""
+        own: enough inliers whose rays meet at a wide enough angle.
+
+        The config's angular threshold is fixed for every depth, and at a few metres it is more than a
+        fruit's radius: a point between two fruit can then take more inliers than either, when a track
+        was handed from one to the other. So the consensus is sought again within the fit tolerance at
+        the first point's depth (`fit_mask`'s), where that is tighter."""
         got = self.backend.triangulate(obs) if len(obs) >= min_try else None
+        if got is not None:
+            tight = self.tolerance_rad(*got)
+            if tight < np.radians(self.cfg.ransac_max_error_deg):
+                got = self.backend.triangulate(obs, tight)
         strong = got is not None and len(got[1]) >= self.cfg.min_observations
         return got, strong and self.angle(*got) >= self.strong_deg
 
@@ -524,6 +563,8 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
                          cfg.reproj_sigma_px)  # fmt: skip
     if cfg.bundle_adjust:  # then weighted by how much of the fruit each view showed
         xyz = [model.refine(x, c["obs"]) for x, c in zip(xyz, strong)]
+        trim = [solver.trimmed(x, c["obs"], model.refine) for x, c in zip(xyz, strong)]
+        xyz, strong = [x for x, _ in trim], [dict(c, obs=o) for c, (_, o) in zip(strong, trim)]
     points = list(zip(xyz, strong)) + [(c["xyz"], c) for c in cands if c["prior"]]
     keep, err, ang = _judge(views, [(x, c["obs"]) for x, c in points], cfg, solver.tol_1m,
                             [c["prior"] for _, c in points])  # fmt: skip
