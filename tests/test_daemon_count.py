@@ -22,18 +22,25 @@ from sim.orchard_gen import OrchardLayout, build_orchard
 from sim.render import Renderer, look_at
 
 sys.path.insert(0, os.path.dirname(__file__))
-from fc_process import FcProcess, Reaper, above, command, daemon, listen, phase, vehicle_file  # noqa: E402
+from fc_process import FcProcess, Reaper, command, daemon, listen, phase, vehicle_file  # noqa: E402
 from mosquitto import Broker  # noqa: E402
 
 W, H = 320, 240
 RANGE_M = 2.0  # from the camera to the trunk
-TREE_S = 10.0  # seconds of the video that show the tree
+RATE_HZ = 5.0
+GROUND_S = 10.0  # seconds of the video that show the tree from the ground
+CLIMB_S = 10.0  # then grey while the vehicle arms and climbs (it is at its height well before the end)
+HOLD_S = 8.0  # then the tree from the height it hovers at
+HOLD_M = 1.0  # the mission's height: the vehicle climbs this far and hovers there (paused)
 
 
-def _orchard_video(path: Path, tree_s: float, blank_s: float, rate_hz: float) -> Path:
-    """An MJPG video file: `tree_s` of one small orange tree seen from RANGE_M in front of it, rendered by
-    the simulator (what the forward camera sees while the vehicle waits on the ground), then `blank_s`
-    of plain grey (once it flies: a still picture of the tree would not fit a camera that moves)."""
+def _orchard_video(path: Path) -> Path:
+    """An MJPG video file at RATE_HZ, its time line the vehicle's from the camera's opening: one small
+    orange tree seen from RANGE_M in front of it, rendered by the simulator, while the vehicle waits on
+    the ground (GROUND_S); grey while it climbs (CLIMB_S: a picture that does not move with the camera
+    would not fit it); the tree again from HOLD_M higher while it hovers there (HOLD_S); grey after
+    (the landing). Each fruit is thus seen from two places a metre apart, the parallax the count's
+    evidence needs: from one place its depth is only the box size's guess."""
     orch = build_orchard(
         OrchardLayout(species="orange", rows=1, trees_per_row=1, jitter_m=0.0), 0, height_m=2.5,
         trunk_height_m=0.6, fruit_count=40, leaf_density=0.15, ground_margin_m=3.0,
@@ -41,13 +48,17 @@ def _orchard_video(path: Path, tree_s: float, blank_s: float, rate_hz: float) ->
     tx, ty = orch.trees[0].trunk_xy
     renderer = Renderer(orch, threads=1)
     intr = CameraIntrinsics.from_fov(W, H, 90.0)
-    image = renderer.render_rgb(look_at([tx - RANGE_M, ty, 1.4], [tx, ty, 1.4]), intr).image
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), rate_hz, (W, H))
-    for _ in range(int(tree_s * rate_hz)):
-        vw.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+
+    def view(z: float) -> np.ndarray:
+        image = renderer.render_rgb(look_at([tx - RANGE_M, ty, z], [tx, ty, z]), intr).image
+        return cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+
     grey = np.full((H, W, 3), 128, np.uint8)
-    for _ in range(int(blank_s * rate_hz)):
-        vw.write(grey)
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), RATE_HZ, (W, H))
+    parts = ((view(1.0), GROUND_S), (grey, CLIMB_S), (view(1.0 + HOLD_M), HOLD_S), (grey, 200.0))
+    for frame, seconds in parts:
+        for _ in range(int(seconds * RATE_HZ)):
+            vw.write(frame)
     vw.release()
     return path
 
@@ -61,10 +72,10 @@ def _mission(tmp_path: Path) -> Path:
         "schema": "canopy.mission/1",
         "frame": "world",
         "origin": {"position_m": [0, 0, 0], "yaw_rad": 0.0},
-        "height_m": 3.0,
+        "height_m": HOLD_M,
         "rig": "front",
         "cameras": [cam],
-        "waypoints_m": [[0, 0, 3.0], [20, 0, 3.0]],
+        "waypoints_m": [[0, 0, HOLD_M], [-20, 0, HOLD_M]],  # away from the tree (it is paused first)
         "trees": [
             {"id": 0, "row": 0, "index": 0, "trunk_m": [RANGE_M + 0.1, 0.0]},
             {"id": 1, "row": 0, "index": 1, "trunk_m": [RANGE_M + 6.0, 0.0]},
@@ -76,12 +87,12 @@ def _mission(tmp_path: Path) -> Path:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(300)
 def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
     with Reaper() as reap, FcProcess("--pty", duration_s=200, odometry_hz=30) as fc, Broker() as broker:
         mission = _mission(tmp_path)
-        rgb = {"video_file": _orchard_video(tmp_path / "orchard.avi", TREE_S, 200.0, 5.0), "width": W,
-               "height": H, "rate_hz": 5.0, "intrinsics": CameraIntrinsics.from_fov(W, H, 90.0)}  # fmt: skip
+        rgb = {"video_file": _orchard_video(tmp_path / "orchard.avi"), "width": W, "height": H,
+               "rate_hz": RATE_HZ, "intrinsics": CameraIntrinsics.from_fov(W, H, 90.0)}  # fmt: skip
         cfg = vehicle_file(tmp_path, fc, broker, mission, rgb=rgb)
         events = listen(reap, broker, "canopy/test-01/events", 200)
         states = listen(reap, broker, "canopy/test-01/state", 200)
@@ -89,14 +100,20 @@ def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
         log = tmp_path / "logs" / "flight.mcap"
         vehicle = reap(daemon(cfg, log, {**os.environ, "CANOPY_TEST_TOKEN": "s3cret"}))
         states.wait(lambda _line: True, 60, "the first state message")
-        # on the ground, at rest in front of the tree: the frames the count triangulates
+        # on the ground, at rest in front of the tree: the first frames the count triangulates
         events.wait(lambda ln: '"kind":"camera_open"' in ln, 30, "the camera open")
-        time.sleep(TREE_S + 1.0)  # the tree's part of the video has played before the vehicle moves
+        opened = time.monotonic()
+        time.sleep(GROUND_S + 1.0)  # the ground's part of the video has played before the vehicle moves
         # the preview during the flight: tracks confirmed so far, per tree, not final
         preview = json.loads(counts.wait(lambda ln: '"final":false' in ln, 10, "a preview").split(" ", 1)[1])
         command(broker, "test-01", "start")
         events.wait(phase("takeoff: armed in offboard"), 60, "takeoff")
-        states.wait(above(0.5), 30, "a climb above 0.5 m")
+        events.wait(phase("mission"), 30, "the mission height")
+        command(broker, "test-01", "pause")  # hover where it is, in front of the tree
+        events.wait(phase("paused"), 10, "the pause")
+        hold = opened + GROUND_S + CLIMB_S
+        assert time.monotonic() < hold, "the vehicle reached its height after the video's climb ended"
+        time.sleep(hold + HOLD_S + 1.0 - time.monotonic())  # the second view has played while it hovered
         vehicle.send_signal(signal.SIGINT)
         out, err = vehicle.communicate(timeout=150)
         assert vehicle.returncode == 0, err

@@ -499,7 +499,10 @@ class _KnownPoseSolver:
             if strong:
                 cands.append({"keys": [key], "xyz": got[0], "obs": got[1], "prior": False})
             elif cfg.depth_prior and len(obs) >= cfg.prior_min_observations:
-                weak.append((key, obs, None if got is None else got[0]))
+                # RANSAC's point starts the prior's solve only where its rays tell some depth (views
+                # from one place, a hover, leave it anywhere along them)
+                told = got is not None and self.angle(*got) >= cfg.min_tri_angle_deg
+                weak.append((key, obs, got[0] if told else None))
         if cfg.depth_prior:
             wide = [
                 (c["xyz"], c["obs"])
