@@ -49,9 +49,10 @@ class CountConfig:
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     # A landmark counts once the flight has shown it as a fruit (evidence.py): two standard deviations
     # of its centre within the fruit's radius (`max_position_sigma_radii` 0.5), most views holding fruit
-    # colour and boxes of one fruit's size. Chosen on tuning flights: looser let through landmarks
-    # placed between two fruit or along the rays of one, tighter lost fruit seen from a short stretch of
-    # the path. The colour test needs the images (`fruit_colour`); without them it passes.
+    # colour and boxes of one fruit's size. Chosen on tuning flights (seeds 1-5, true poses; 0.6-1.0
+    # gained a little recall on some and lost more precision): looser let through landmarks placed
+    # between two fruit or along the rays of one, tighter lost fruit seen from a short stretch of the
+    # path. The colour test needs the images (`fruit_colour`); without them it passes.
     max_position_sigma_radii: float = 0.5
     fruit_colour: bool = True
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
