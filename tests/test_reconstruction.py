@@ -10,7 +10,9 @@ import pytest
 from actors.messages import CameraIntrinsics, Odometry
 from actors.poses import PoseTrack
 from actors.reconstruction.assign import assign_trees
-from actors.reconstruction.cluster import cluster_landmarks, seen_views
+from actors.reconstruction.cluster import cluster_landmarks
+from actors.reconstruction.count import CountConfig
+from actors.reconstruction.evidence import REASONS, fruit_evidence
 from actors.reconstruction.score import FruitTable, score, visible_truth
 from actors.reconstruction.triangulate import (
     FrameObservations,
@@ -32,9 +34,11 @@ def project(points, wc):
 
 
 def scene(
-    points, n_frames=20, step=0.1, noise_px=0.5, seed=0, key_of=None, poses=True, wobble=0.0, radius_m=None
-):
-    """Frames past the points; boxes 20 px, or the size a fruit of `radius_m` has at its depth."""
+    points, n_frames=20, step=0.1, noise_px=0.5, seed=0, key_of=None, poses=True, wobble=0.0, radius_m=None,
+    noise_radii=None,
+):  # fmt: skip
+    """Frames past the points; boxes 20 px, or the size a fruit of `radius_m` has at its depth. Box
+    centres scatter by `noise_px`, or by `noise_radii` of the fruit's radius in the image."""
     rng = np.random.default_rng(seed)
     frames = []
     for k in range(n_frames):
@@ -49,10 +53,11 @@ def scene(
         depth = (points[idx] - wc[:3, 3]) @ wc[:3, 2]
         size = np.full(len(idx), 20.0) if radius_m is None else 2 * radius_m * INTR.fx / depth
         wh = None if radius_m is None else 2 * radius_m * np.stack([INTR.fx / depth, INTR.fy / depth], 1)
+        spread = noise_px if noise_radii is None else noise_radii * size[:, None] / 2
         frames.append(
             FrameObservations(
                 f"f{k}", "cam", np.linalg.inv(wc) if poses else None, keys,
-                uv[idx] + rng.normal(0, noise_px, (len(idx), 2)), size, wh,
+                uv[idx] + rng.normal(0, 1.0, (len(idx), 2)) * spread, size, wh,
             )
         )  # fmt: skip
     return frames
@@ -116,14 +121,16 @@ def test_fragments_of_a_partly_hidden_fruit_are_joined():
 def test_a_near_fruits_scattered_box_centres_keep_its_landmark():
     """A near fruit (17 px radius) seen through moving gaps in the leaves: box centres scatter 6 px
     about its centre, within its outline. Its mean reprojection error passes the fixed 4 px, but not
-    the tolerance that scales with the fruit's size in the image, so it stays."""
+    the tolerance that scales with the fruit's size in the image, so it stays with most of its views."""
     r = 0.08
     frames = scene(np.array([[0.0, 1.5, 1.0]]), noise_px=6.0, radius_m=r, seed=4)
     lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
     assert len(lm) == 1 and lm.reproj_error_px[0] > 4.0
     assert np.linalg.norm(lm.xyz[0] - [0.0, 1.5, 1.0]) < 0.05
+    assert lm.n_obs[0] >= 15  # of 20: the few beyond its outline's share go
+    # held to a tenth of its radius (2 px), few of its views fit any one point
     fixed = TriangulationConfig(fruit_radius_m=r, merge_radius_share=0.1)
-    assert len(triangulate_known_poses(frames, {"cam": INTR}, fixed)) == 0
+    assert triangulate_known_poses(frames, {"cam": INTR}, fixed).n_obs.sum() <= 5
 
 
 def test_two_boxes_on_one_fruit_join_and_touching_fruit_stay_apart():
@@ -150,54 +157,102 @@ def test_two_boxes_on_one_fruit_join_and_touching_fruit_stay_apart():
         assert np.linalg.norm(x - pts[keys[0][1] % 200]) < 0.03
 
 
-def test_a_fruit_counts_once_views_show_enough_of_it():
-    """Seen share: box area over the whole fruit's box at the landmark. A fruit only ever seen through a
-    gap (boxes 0.4 x 0.4 of its outline: 16%) is a landmark but shows in no view. (The scene's boxes
-    are 2 f r / z, which off the axis is cos(theta) of the fruit's true image: views here are within
-    22 degrees of the axis, so shares read up to 7.4% low.)"""
-    r = 0.04
-    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
+def test_position_sigma_is_the_landmarks_spread_under_box_noise():
+    """The reported sigma (the largest standard deviation of a landmark's position, from its views'
+    geometry and the box centres' scatter the flight shows) against the truth: box centres stray by a
+    tenth of the fruit's radius in the image, and over noise draws each point's error (along its
+    loosest direction, depth, seen from the side) has about that spread."""
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (15, 3))
+    cfg = TriangulationConfig(fruit_radius_m=0.04)
+    # the noise drawn, in pixels: a tenth of each fruit's radius in the image (its depth is y, seen from
+    # the side), per axis
+    drawn_px = np.median(0.1 * INTR.fx * 0.04 / pts[:, 1])
+    err, sig = [], []
+    for seed in range(12):
+        frames = scene(pts, seed=seed, radius_m=0.04, noise_radii=0.1)
+        lm = triangulate_known_poses(frames, {"cam": INTR}, cfg)
+        assert len(lm) == 15
+        order = [key[1] for key in lm.keys]
+        err.append(np.linalg.norm(lm.xyz - pts[order], axis=1))
+        sig.append(lm.position_sigma_m)
+        # the flight's own residual scale, in units of the 1 px box-centre floor: the noise drawn
+        assert 0.8 < lm.stats["residual_scale"] / (drawn_px / cfg.reproj_sigma_px) < 1.25
+    err, sig = np.array(err), np.array(sig)
+    ratio = np.sqrt(np.mean(err**2, axis=0)) / sig.mean(axis=0)  # per point over the draws
+    assert 0.8 < np.median(ratio) < 1.3, ratio  # the error's other axes add a little to its norm
+    assert np.all(sig < 0.02)  # a tenth of the radius (0.6-0.9 px) over a 2 m stretch of path
 
-    def gap(k, keys, uv, wh):
-        wh[[key[1] == 1 for key in keys]] *= 0.4
-        return keys, uv, wh
 
+def _ten_far_and_one_short() -> list[FrameObservations]:
+    """Ten fruit (4 cm) seen over 20 frames 10 cm apart, and an eleventh (key 50) at 3.5 m seen only in 3
+    more frames 1 cm apart, with box sizes from its true depth."""
+    rng = np.random.default_rng(3)
+    far = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (10, 3))
+    base = scene(far, n_frames=20, radius_m=0.04)
+    short = scene(np.array([[-0.9, 3.5, 1.2]]), n_frames=3, step=0.01, radius_m=0.04, key_of=lambda i, k: 50)
+    return base + [FrameObservations("s" + f.name, *astuple_tail(f)) for f in short]
+
+
+def test_a_fruit_counts_once_its_views_pin_it_down():
+    """Fruit seen from a 2 m stretch of the path are located to millimetres and count. One seen in 3
+    frames 1 cm apart gets a landmark (the depth prior places it from its box sizes) but its depth is
+    loose by the prior's spread, decimetres: it might be any fruit along those rays, so it does not."""
     lm = triangulate_known_poses(
-        _edit(scene(pts, radius_m=r), gap), {"cam": INTR}, TriangulationConfig(fruit_radius_m=r)
+        _ten_far_and_one_short(), {"cam": INTR}, TriangulationConfig(fruit_radius_m=0.04)
     )
-    assert len(lm) == 2
-    share = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
-    assert share[0].min() >= 0.95 and share[0].max() <= 1.01
-    assert share[1].min() >= 0.16 * 0.92 and share[1].max() <= 0.16 * 1.01
-    clusters = cluster_landmarks(lm.xyz, lm.n_obs, r)
-    seen = seen_views(clusters, lm.seen_share, 0.32)
-    counted = clusters.subset(seen >= 3)
-    assert len(counted) == 1 and np.linalg.norm(counted.centres[0] - pts[0]) < 0.03
-    assert sorted(counted.labels.tolist()) == [-1, 0]
+    assert len(lm) == 11
+    ev = fruit_evidence(lm, 0.04, CountConfig().max_position_sigma_radii)
+    short_one = [key[1] == 50 for key in lm.keys]
+    assert ev.counted.tolist() == [not s for s in short_one]
+    assert lm.position_sigma_m[short_one][0] > 0.1 and lm.position_sigma_m[~np.array(short_one)].max() < 0.01
+    assert ev.summary() == {"not_located": 1, "not_fruit_coloured": 0, "not_one_fruit": 0}
 
 
 def test_a_view_shows_no_more_of_a_fruit_than_its_fruit_pixels():
-    """Whole-fruit boxes on both points; the second's boxes hold fruit pixels for a tenth of its disc
-    (a fruit behind a lattice of leaves, or soil the detector took for one): its fruit share is that
-    tenth and no view of it counts, while the first, whose boxes hold its whole disc in fruit pixels,
-    shows all of itself in both measures."""
+    """Whole-fruit boxes on three points. The second's boxes hold fruit pixels for a tenth of its disc
+    (a fruit behind a lattice of leaves): its fruit share is that tenth, and it still counts, since its
+    views show fruit colour. The third's boxes hold none (a box on a leaf that stays put): it is located
+    as well as the others, but not fruit, so it does not count. The first shows all of itself in both
+    measures."""
     r = 0.04
-    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5]])
+    pts = np.array([[0.0, 3.5, 1.0], [0.6, 4.0, 1.5], [-0.5, 3.8, 1.3]])
     frames = []
     for f in scene(pts, radius_m=r):
         disc = np.pi * (f.box_wh_px[:, 0] / 2) * (f.box_wh_px[:, 1] / 2)  # px of the whole fruit's disc
-        frames.append(replace(f, fruit_px=np.where([k[1] == 1 for k in f.keys], 0.1, 1.0) * disc))
+        colour = np.array([{0: 1.0, 1: 0.1, 2: 0.0}[k[1]] for k in f.keys])
+        frames.append(replace(f, fruit_px=colour * disc))
     lm = triangulate_known_poses(frames, {"cam": INTR}, TriangulationConfig(fruit_radius_m=r))
     box = {k[1]: sh for k, sh in zip(lm.keys, lm.seen_share)}
     fruit = {k[1]: sh for k, sh in zip(lm.keys, lm.fruit_share)}
-    for k in (0, 1):  # the scene's boxes are 2 f r / z: up to 7.4% small off the axis (see above)
+    for k in (0, 1, 2):  # the scene's boxes are 2 f r / z: up to 7.4% small off the axis (see above)
         assert box[k].min() >= 0.92 and box[k].max() <= 1.01
     np.testing.assert_allclose(fruit[0], 1.0, atol=0.05)
     np.testing.assert_allclose(fruit[1], 0.1, atol=0.01)
-    clusters = cluster_landmarks(lm.xyz, lm.n_obs, r)
-    seen = seen_views(clusters, lm.seen_share, 0.32, lm.fruit_share, 0.3)
-    assert sorted(seen.tolist()) == [0, len(fruit[0])]
-    assert sorted(seen_views(clusters, lm.seen_share, 0.32).tolist()) == [len(fruit[1]), len(fruit[0])]
+    np.testing.assert_allclose(fruit[2], 0.0)
+    ev = fruit_evidence(lm, r, CountConfig().max_position_sigma_radii)
+    got = {k[1]: (bool(c), int(why)) for k, c, why in zip(lm.keys, ev.counted, ev.reason)}
+    assert got == {0: (True, -1), 1: (True, -1), 2: (False, REASONS.index("not_fruit_coloured"))}
+
+
+def test_a_box_over_a_bunch_is_not_one_fruit():
+    """Boxes three fruit wide and two high around one landmark (a bunch boxed as one): nine times a
+    whole fruit's box at its depth, far beyond the spread of box size against depth that the scene's
+    well-seen fruit show, so it does not stand for one fruit."""
+    r = 0.04
+    rng = np.random.default_rng(5)
+    pts = np.vstack([rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (8, 3)), [[0.1, 3.6, 1.1]]])
+
+    def bunch(k, keys, uv, wh):
+        wh[[key[1] == 8 for key in keys]] *= [3.0, 3.0]
+        return keys, uv, wh
+
+    lm = triangulate_known_poses(
+        _edit(scene(pts, radius_m=r), bunch), {"cam": INTR}, TriangulationConfig(fruit_radius_m=r)
+    )
+    ev = fruit_evidence(lm, r, CountConfig().max_position_sigma_radii)
+    why = {k[1]: int(w) for k, w in zip(lm.keys, ev.reason)}
+    assert why == {**{i: -1 for i in range(8)}, 8: REASONS.index("not_one_fruit")}
 
 
 def _sphere_image(c_cam: np.ndarray, r: float) -> tuple[float, float, int]:
@@ -249,13 +304,7 @@ def test_depth_prior_places_low_parallax_tracks():
     Ten well-seen fruit calibrate the size-depth relation; the eleventh is seen in 3 frames 1 cm apart.
     Without the prior it is dropped (rays too parallel); with it, it lands within 10% of its depth.
     """
-    rng = np.random.default_rng(3)
-    far = rng.uniform([-1, 3, 0.5], [1, 4.5, 2], (10, 3))
-    near = np.array([[-0.9, 3.5, 1.2]])
-    base = scene(far, n_frames=20, radius_m=0.04)
-    # the last fruit only in 3 more frames 1 cm apart: box sizes from its true depth
-    short = scene(near, n_frames=3, step=0.01, radius_m=0.04, key_of=lambda i, k: 50)
-    frames = base + [FrameObservations("s" + f.name, *astuple_tail(f)) for f in short]
+    frames = _ten_far_and_one_short()
     cfg = TriangulationConfig(fruit_radius_m=0.04)
     lm = triangulate_known_poses(frames, {"cam": INTR}, cfg)
     assert len(lm) == 11 and lm.stats["depth_prior"] == 1

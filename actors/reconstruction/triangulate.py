@@ -107,6 +107,9 @@ class Landmarks:
     # whole fruit's image (NaN where the frame's fruit pixels were not measured)
     seen_share: list[np.ndarray] = field(default_factory=list)
     fruit_share: list[np.ndarray] = field(default_factory=list)
+    # (L,) with poses, how well the views pin each landmark down: the largest standard deviation of its
+    # position (m), from the geometry of its views and the box centres' scatter (`_position_sigmas`)
+    position_sigma_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -192,11 +195,15 @@ class _ColmapBackend:
         self.opts.ransac.random_seed = int(cfg.seed)
         self.opts.min_tri_angle = float(np.radians(cfg.min_tri_angle_deg))
 
-    def triangulate(self, obs: list[Obs]):
-        """RANSAC triangulation of these observations -> (xyz, inlier observations) or None."""
+    def triangulate(self, obs: list[Obs], max_error_rad: float | None = None):
+        """RANSAC triangulation of these observations -> (xyz, inlier observations) or None; the inlier
+        threshold is the config's unless `max_error_rad` is given."""
         import pycolmap
 
         rec = self.rec
+        self.opts.ransac.max_error = float(
+            np.radians(self.cfg.ransac_max_error_deg) if max_error_rad is None else max_error_rad
+        )
         images = [rec.image(i) for i, _ in obs]
         uv = np.array([images[k].points2D[j].xy for k, (_, j) in enumerate(obs)])
         res = pycolmap.estimate_triangulation(
@@ -245,8 +252,9 @@ class _CvBackend:
             np.radians(cfg.ransac_max_error_deg), np.radians(cfg.min_tri_angle_deg), int(cfg.seed)
         )
 
-    def triangulate(self, obs: list[Obs]):
-        return ransac_triangulate(self.views, obs, self.opts)
+    def triangulate(self, obs: list[Obs], max_error_rad: float | None = None):
+        opts = self.opts if max_error_rad is None else replace(self.opts, max_error_rad=max_error_rad)
+        return ransac_triangulate(self.views, obs, opts)
 
     def refine(self, points: list[tuple[np.ndarray, list[Obs]]]) -> list[np.ndarray]:
         return [refine_point(self.views, x, o) for x, o in points]
@@ -307,6 +315,12 @@ class _DepthPrior:
         self.scale = 1.0
         self.sigma_log = float(np.hypot(cfg.fruit_radius_cv, 0.2))  # uncalibrated: radius and box spread
         self.calibration_tracks = 0
+        # a whole fruit's box against 2 r / z: per track its largest (the view that showed most of it)
+        self.whole_scale = 1.0
+
+    def _largest(self, xyz: np.ndarray, obs: list[Obs]) -> float | None:
+        vals = [self.views.depth(i, xyz) * self.angular[(i, j)] for i, j in obs]
+        return float(np.log(max(vals))) if vals and min(vals) > 0 else None
 
     def _stat(self, xyz: np.ndarray, obs: list[Obs]) -> float | None:
         vals = []
@@ -327,6 +341,8 @@ class _DepthPrior:
         med = float(np.median(logs))
         self.scale = float(np.exp(med))
         self.sigma_log = float(max(1.4826 * np.median(np.abs(logs - med)), self.cfg.fruit_radius_cv))
+        largest = [v for v in (self._largest(x, o) for x, o in tracks) if v is not None]
+        self.whole_scale = float(np.exp(np.median(largest) - np.log(2.0 * self.cfg.fruit_radius_m)))
 
     def mean_depth(self, xyz: np.ndarray, obs: list[Obs]) -> float:
         return float(np.mean([self.views.depth(i, xyz) for i, _ in obs]))
@@ -389,33 +405,67 @@ class _KnownPoseSolver:
         self.prior = _DepthPrior(self.views, angular, cfg)
         self.strong_deg = cfg.prior_below_deg if cfg.depth_prior else 0.0
 
-    def fits(self, xyz: np.ndarray, obs: list[Obs], must: frozenset = frozenset()) -> bool:
-        """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
-        within its tolerance: a share of the fruit's radius as it would look at the point's depth (at
-        least `merge_min_px`). The centre of a box on any visible part of a fruit lies within its
-        outline; a partly hidden fruit's box is small and off its centre, so the tolerance scales with
-        the whole fruit, not with the box."""
+    def fit_mask(self, xyz: np.ndarray, obs: list[Obs]) -> np.ndarray | None:
+        """Per observation, whether it reprojects within its tolerance: a share of the fruit's radius as
+        it would look at the point's depth (at least `merge_min_px`); None if the point is behind a
+        camera. The centre of a box on any visible part of a fruit lies within its outline; a partly
+        hidden fruit's box is small and off its centre, so the tolerance scales with the whole fruit,
+        not with the box."""
         views, cfg = self.views, self.cfg
         good = []
         for image_id, idx in obs:
             uv = views.project(image_id, xyz)
             if uv is None:
-                return False
+                return None
             z = views.depth(image_id, xyz)
             tol = max(cfg.merge_min_px, self.tol_1m[views.camera_id(image_id)] / max(z, 1e-6))
-            ok = np.linalg.norm(np.asarray(uv) - views.uv(image_id, idx)) <= tol
-            if not ok and image_id in must:
-                return False
-            good.append(ok)
-        return sum(good) >= cfg.merge_fit_share * len(obs)
+            good.append(np.linalg.norm(np.asarray(uv) - views.uv(image_id, idx)) <= tol)
+        return np.array(good, dtype=bool)
+
+    def tolerance_rad(self, xyz: np.ndarray, obs: list[Obs]) -> float:
+        """`fit_mask`'s tolerance as an angle, at the point's mean depth over these views."""
+        views, cfg = self.views, self.cfg
+        cams = [views.camera_id(i) for i, _ in obs]
+        z = max(float(np.mean([views.depth(i, xyz) for i, _ in obs])), 1e-6)
+        f = float(np.mean([np.sqrt(np.prod(views.focal(c))) for c in cams]))
+        return max(cfg.merge_min_px, float(np.mean([self.tol_1m[c] for c in cams])) / z) / f
+
+    def fits(self, xyz: np.ndarray, obs: list[Obs], must: frozenset = frozenset()) -> bool:
+        """Nearly every observation (`merge_fit_share`), and every one in the images `must`, reprojects
+        within its tolerance (`fit_mask`)."""
+        good = self.fit_mask(xyz, obs)
+        if good is None or any(not ok and image_id in must for ok, (image_id, _) in zip(good, obs)):
+            return False
+        return int(good.sum()) >= self.cfg.merge_fit_share * len(obs)
+
+    def trimmed(self, xyz: np.ndarray, obs: list[Obs], refine, rounds: int = 3):
+        """The point refit (`refine(xyz, obs)`) without the observations it does not explain (a track
+        that began on one fruit and was handed to another: RANSAC's angular threshold, fixed for every
+        depth, can take a few of them in), while `min_observations` remain."""
+        for _ in range(rounds):
+            good = self.fit_mask(xyz, obs)
+            if good is None or good.all() or good.sum() < self.cfg.min_observations:
+                break
+            obs = [o for o, ok in zip(obs, good) if ok]
+            xyz = refine(xyz, obs)
+        return xyz, obs
 
     def angle(self, xyz: np.ndarray, obs: list[Obs]) -> float:
         return _tri_angle_deg(np.array([self.views.centre(i) for i, _ in obs]), xyz)
 
     def solve_strong(self, obs: list[Obs], min_try: int):
         """RANSAC triangulation (tried on `min_try` or more observations) and whether it stands on its
-        own: enough inliers whose rays meet at a wide enough angle."""
+        own: enough inliers whose rays meet at a wide enough angle.
+
+        The config's angular threshold is fixed for every depth, and at a few metres it is more than a
+        fruit's radius: a point between two fruit can then take more inliers than either, when a track
+        was handed from one to the other. So the consensus is sought again within the fit tolerance at
+        the first point's depth (`fit_mask`'s), where that is tighter."""
         got = self.backend.triangulate(obs) if len(obs) >= min_try else None
+        if got is not None:
+            tight = self.tolerance_rad(*got)
+            if tight < np.radians(self.cfg.ransac_max_error_deg):
+                got = self.backend.triangulate(obs, tight)
         strong = got is not None and len(got[1]) >= self.cfg.min_observations
         return got, strong and self.angle(*got) >= self.strong_deg
 
@@ -449,7 +499,10 @@ class _KnownPoseSolver:
             if strong:
                 cands.append({"keys": [key], "xyz": got[0], "obs": got[1], "prior": False})
             elif cfg.depth_prior and len(obs) >= cfg.prior_min_observations:
-                weak.append((key, obs, None if got is None else got[0]))
+                # RANSAC's point starts the prior's solve only where its rays tell some depth (views
+                # from one place, a hover, leave it anywhere along them)
+                told = got is not None and self.angle(*got) >= cfg.min_tri_angle_deg
+                weak.append((key, obs, got[0] if told else None))
         if cfg.depth_prior:
             wide = [
                 (c["xyz"], c["obs"])
@@ -509,6 +562,12 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
     xyz = [c["xyz"] for c in strong]
     if cfg.bundle_adjust and strong:
         xyz = solver.backend.refine([(c["xyz"], c["obs"]) for c in strong])
+    model = _CentreModel(views, solver.box_angles, 2.0 * cfg.fruit_radius_m * solver.prior.whole_scale,
+                         cfg.reproj_sigma_px)  # fmt: skip
+    if cfg.bundle_adjust:  # then weighted by how much of the fruit each view showed
+        xyz = [model.refine(x, c["obs"]) for x, c in zip(xyz, strong)]
+        trim = [solver.trimmed(x, c["obs"], model.refine) for x, c in zip(xyz, strong)]
+        xyz, strong = [x for x, _ in trim], [dict(c, obs=o) for c, (_, o) in zip(strong, trim)]
     points = list(zip(xyz, strong)) + [(c["xyz"], c) for c in cands if c["prior"]]
     keep, err, ang = _judge(views, [(x, c["obs"]) for x, c in points], cfg, solver.tol_1m,
                             [c["prior"] for _, c in points])  # fmt: skip
@@ -516,6 +575,10 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
     rec, pids = solver.backend.model([(x, c["obs"]) for x, c in kept], err[keep])
     shares = [_seen_shares(views, x, c["obs"], solver.box_angles, solver.fruit_sr, cfg.fruit_radius_m)
               for x, c in kept]  # fmt: skip
+    placed = [(x, c["obs"], c["prior"]) for x, c in kept]
+    sigma_m, scatter = _position_sigmas(views, placed, solver.prior, model)
+    whole = round(solver.prior.whole_scale, 4)
+    stats = dict(stats, residual_scale=round(scatter, 4), whole_fruit_scale=whole)
     return Landmarks(
         np.array([x for x, _ in kept], dtype=np.float64).reshape(-1, 3),
         [c["keys"][0] for _, c in kept],
@@ -529,7 +592,105 @@ def _landmarks(solver: _KnownPoseSolver, cands: list[dict], stats: dict) -> Land
         dict(stats, landmarks=len(kept)),
         [box for box, _ in shares],
         [fruit for _, fruit in shares],
+        sigma_m,
     )
+
+
+def _linearise(views, xyz: np.ndarray, obs: list[Obs]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The point's reprojection residuals (projection - box centre, px; (2n,)) and how they move with
+    it ((2n, 3), the pinhole's derivative); None if it is at or behind a camera that saw it."""
+    jac, res = [], []
+    for image_id, idx in obs:
+        p = views.pose(image_id)
+        x, y, z = p[:, :3] @ xyz + p[:, 3]
+        uv = views.project(image_id, xyz) if z > 0 else None
+        if uv is None:
+            return None
+        fx, fy = views.focal(views.camera_id(image_id))
+        jac.append(np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]]) @ p[:, :3])
+        res.append(np.asarray(uv) - views.uv(image_id, idx))
+    return np.concatenate(res), np.concatenate(jac)
+
+
+class _CentreModel:
+    """How far a box centre may lie from its fruit's projection, per view and axis (px).
+
+    A box spans the visible part of a fruit. Where it is narrower than the whole fruit's image would be
+    at the point's depth, the fruit's centre lies anywhere in an interval as long as the difference,
+    around the box centre: a uniform spread, variance length^2 / 12, added to the box-centre noise
+    `floor_px`. Whole fruit size: the depth prior's `whole_scale` (the flight's own boxes, from the view
+    of each well-triangulated track that showed most of it). A box cut by the frame's edge or by a leaf
+    is thus told apart from one on the whole fruit, which places the point."""
+
+    def __init__(self, views, box_angles: dict, whole_at_1m_rad: float, floor_px: float) -> None:
+        self.views, self.box_angles, self.whole, self.floor = views, box_angles, whole_at_1m_rad, floor_px
+
+    def sigmas(self, xyz: np.ndarray, obs: list[Obs]) -> np.ndarray:
+        out = []
+        for key in obs:
+            z = max(self.views.depth(key[0], xyz), 1e-6)
+            fx, fy = self.views.focal(self.views.camera_id(key[0]))
+            w, h = self.box_angles[key]
+            hidden = np.array([max(self.whole / z - w, 0.0) * fx, max(self.whole / z - h, 0.0) * fy])
+            out.append(np.sqrt(self.floor**2 + hidden**2 / 12.0))
+        return np.concatenate(out)
+
+    def refine(self, xyz: np.ndarray, obs: list[Obs], steps: int = 5) -> np.ndarray:
+        """Gauss-Newton on the residuals weighted by their spread, from `xyz` (kept if a step fails)."""
+        x = np.asarray(xyz, np.float64)
+        for _ in range(steps):
+            got = _linearise(self.views, x, obs)
+            if got is None:
+                return np.asarray(xyz, np.float64)
+            res, jac = got
+            w = 1.0 / self.sigmas(x, obs) ** 2
+            h = jac.T @ (jac * w[:, None])
+            if np.linalg.cond(h) > 1e12:
+                return np.asarray(xyz, np.float64)
+            step = -np.linalg.solve(h, jac.T @ (w * res))
+            x = x + step
+            if np.linalg.norm(step) < 1e-5:
+                break
+        return x if _linearise(self.views, x, obs) is not None else np.asarray(xyz, np.float64)
+
+
+def _position_sigmas(
+    views, points: list[tuple[np.ndarray, list[Obs], bool]], prior: _DepthPrior, model: _CentreModel
+) -> tuple[np.ndarray, float]:
+    """Per point (xyz, observations, placed by the depth prior), the largest standard deviation of its
+    position (m); and the flight's residual scale.
+
+    The information of a point is sum J^T J / sigma^2 over its views (J: how its projection moves with
+    it; sigma: `model`'s spread of each box centre), plus, for a point the depth prior placed, the
+    prior's on its mean log depth. It is divided by the square of the residual scale: the flight's own
+    (the median over the well-triangulated points of sqrt(chi^2 / (2n - 3))), or a point's own where
+    that is larger (a track that mixes two fruit fits no one point): the a-posteriori variance of a
+    least-squares fit. Few views, rays that meet at a narrow angle, or views that showed little of the
+    fruit leave it loose."""
+    rows = []
+    for xyz, obs, _ in points:
+        got = _linearise(views, xyz, obs)
+        if got is None:
+            rows.append((None, np.inf))
+            continue
+        res, jac = got
+        sig = model.sigmas(xyz, obs)
+        dof = max(2 * len(obs) - 3, 1)
+        rows.append((jac / sig[:, None], float(np.sqrt(np.sum((res / sig) ** 2) / dof))))
+    own = np.array([r for _, r in rows])
+    strong = [r for (_, r), (_, _, from_prior) in zip(rows, points) if not from_prior and np.isfinite(r)]
+    scatter = float(np.median(strong)) if strong else 1.0
+    out = np.full(len(points), np.inf)
+    for k, ((jac, _), (xyz, obs, from_prior)) in enumerate(zip(rows, points)):
+        if jac is None:
+            continue
+        info = jac.T @ jac / max(scatter, own[k]) ** 2
+        if from_prior:  # the prior's residual (mean log depth - its target) / sigma_log, differentiated
+            g = np.mean([views.pose(i)[2, :3] / views.depth(i, xyz) for i, _ in obs], axis=0)
+            info = info + np.outer(g, g) / prior.sigma_log**2
+        w = np.linalg.eigvalsh(info)
+        out[k] = float(1.0 / np.sqrt(w[0])) if w[0] > 0 else np.inf
+    return out, scatter
 
 
 def _seen_shares(
@@ -561,9 +722,11 @@ def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lamb
     `solve(obs)` gives (xyz, inlier obs, whether the depth prior placed it) or None.
 
     Two candidates nearer than `search_m` (or the reach of a depth-prior candidate, which is uncertain
-    along its rays) are joined, nearest pairs first, when one point explains all their observations.
-    In a frame that both saw, each box must fit: two boxes on one fruit (its halves either side of a
-    leaf) are close enough for that, two fruit side by side are not. Returns the number of joins;
+    along its rays) are joined, nearest pairs first, when one point explains all their observations:
+    nearly all of each one's (a long fragment's share must not hide a short one that does not fit:
+    a fruit watched from a hover, joined to the rays of another fruit). In a frame that both saw, each
+    box must fit: two boxes on one fruit (its halves either side of a leaf) are close enough for that,
+    two fruit side by side are not. Returns the number of joins;
     `cands` is edited in place.
     """
     joins = 0
@@ -585,10 +748,11 @@ def _merge_fragments(cands: list[dict], solve, fits, search_m: float, reach=lamb
             a, b = cands[i], cands[j]
             shared = frozenset({im for im, _ in a["obs"]} & {im for im, _ in b["obs"]})
             union = sorted(a["obs"] + b["obs"])
-            attempt = (tuple(union), shared)
+            attempt = (tuple(sorted(a["obs"])), tuple(sorted(b["obs"])))
             if attempt not in tried:
                 got = solve(union)
-                fit = got is not None and len(got[1]) >= len(union) and fits(got[0], union, shared)
+                fit = got is not None and len(got[1]) >= len(union)
+                fit = fit and all(fits(got[0], side["obs"], shared) for side in (a, b))
                 tried[attempt] = got if fit else None
             got = tried[attempt]
             if got is None:
