@@ -16,6 +16,7 @@ Layout (all lengths in metres, world frame: x along the rows, y across, z up; an
                   "max_depth_m": 5.0, "body_from_camera": [[...4], [...4], [...4], [...4]],
                   "rate_hz": 15.0, "exposure_time_s": 0.005}, ...],      # these two optional
      "speed_mps": 1.0,                                          # optional: the cruise speed planned
+     "fruit_radius_m": 0.035,                                   # optional: the crop's typical fruit
      "waypoints_m": [[x, y, z], ...], "yaw_rad": [...],        # yaw_rad optional, one per waypoint
      "trees": [{"id": 0, "row": 0, "index": 0, "trunk_m": [x, y]}, ...],
      "orchard": {"generator": "weberpenn", "seed": 7, "species": ["walnut"], "rows": 2, ...},
@@ -52,6 +53,7 @@ _KEYS = {
     "yaw_rad",
     "trees",
     "speed_mps",
+    "fruit_radius_m",
     "orchard",
     "meta",
 }
@@ -98,6 +100,7 @@ class Mission:
     vehicle: str = "multirotor"
     sample_step_m: float | None = None
     speed_mps: float | None = None  # the cruise speed the plan chose; the planner flies no faster
+    fruit_radius_m: float | None = None  # the crop's typical fruit radius: the count's scale
     frame: str = FRAME
     orchard: dict[str, Any] | None = None  # the simulated orchard it was planned on (module docstring)
     meta: dict[str, Any] = field(default_factory=dict)
@@ -150,6 +153,8 @@ class Mission:
             d["yaw_rad"] = np.asarray(self.yaw_rad, dtype=float).tolist()
         if self.speed_mps is not None:
             d["speed_mps"] = float(self.speed_mps)
+        if self.fruit_radius_m is not None:
+            d["fruit_radius_m"] = float(self.fruit_radius_m)
         if self.orchard is not None:
             d["orchard"] = self.orchard
         if self.meta:
@@ -220,6 +225,11 @@ class Mission:
             speed = _num(d["speed_mps"], "speed_mps")
             if speed <= 0:
                 raise MissionError(f"speed_mps: expected a number > 0, got {speed}")
+        radius = None
+        if "fruit_radius_m" in d:
+            radius = _num(d["fruit_radius_m"], "fruit_radius_m")
+            if not 0 < radius <= 0.5:
+                raise MissionError(f"fruit_radius_m: expected a radius in (0, 0.5] m, got {radius}")
         orchard = d.get("orchard")
         if orchard is not None:
             _obj(orchard, "orchard")
@@ -231,6 +241,7 @@ class Mission:
         m.origin_m, m.origin_yaw_rad, m.yaw_rad = tuple(pos), oyaw, yaw
         m.vehicle, m.sample_step_m, m.frame, m.meta = vehicle, step, FRAME, dict(meta)
         m.speed_mps = speed
+        m.fruit_radius_m = radius
         m.orchard = None if orchard is None else dict(orchard)
         return m
 

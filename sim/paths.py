@@ -15,6 +15,7 @@ import numpy as np
 from actors.mission import Mission, MissionTree
 from sim.cameras import Rig, rig_from_settings
 from sim.orchard import PART_GROUND, Orchard, TreeInfo
+from sim.species import SPECIES
 
 ROW_GAP_MIN_M = 1.5  # trunks further apart than this across the rows belong to different rows
 HEADLAND_M = 2.0  # block paths turn this far beyond the canopy's ends: room to turn clear of the crowns
@@ -333,6 +334,9 @@ def mission_from_path(
     """
     table = orchard if isinstance(orchard, list) else _layout(orchard).trees
     trees = [MissionTree(t.tree_id, t.row, t.index, tuple(t.trunk_xy)) for t in table]
+    species = (orchard_record or {}).get("species") or []
+    # one crop: its fruit's typical size travels with the mission, as the count's scale
+    kinds = {SPECIES[str(s).lower()].fruit.radius_m for s in species if str(s).lower() in SPECIES}
     p0 = path.points_m[0]
     return Mission(
         waypoints_m=path.points_m.copy(),
@@ -346,6 +350,7 @@ def mission_from_path(
         vehicle=path.vehicle,
         sample_step_m=float(path.step_m),
         orchard=orchard_record,
+        fruit_radius_m=kinds.pop() if len(kinds) == 1 else None,
         meta={"path": path.kind, **(meta or {})},
     )
 

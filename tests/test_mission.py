@@ -100,6 +100,10 @@ def test_planned_speed_and_camera_timing_round_trip_and_are_checked(tmp_path):
     assert back.cruise_speed_mps(2.0) == 0.75 and back.cruise_speed_mps(0.5) == 0.5
     assert _mission().cruise_speed_mps(2.0) == 2.0  # no planned speed: the vehicle's limit
     _bad(lambda d: d.__setitem__("speed_mps", 0), r"^speed_mps: expected a number > 0")
+    fruit = Mission.load(_mission(fruit_radius_m=0.035).save(tmp_path / "f.json"))
+    assert fruit.fruit_radius_m == 0.035 and _mission().fruit_radius_m is None
+    for bad in (0, -0.01, 0.6, float("nan"), float("inf")):
+        _bad(lambda d, v=bad: d.__setitem__("fruit_radius_m", v), r"^fruit_radius_m: expected")
     _bad(lambda d: d.__setitem__("speed_mps", "fast"), r"^speed_mps: expected a finite number")
     _bad(lambda d: d["cameras"][0].__setitem__("rate_hz", -1), r"^cameras\[0\]\.rate_hz: expected frames")
     _bad(

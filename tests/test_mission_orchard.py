@@ -20,6 +20,7 @@ from canopy.commands.count import _flight
 from canopy.commands.fly import check_mission_options
 from canopy.sim_flight import FlightOptions, make_scene
 from sim.orchard_gen import OrchardLayout
+from sim.species import SPECIES
 from sim.studies import (
     HeightsConfig,
     OrchardConfig,
@@ -56,6 +57,7 @@ def test_fly_grows_the_orchard_the_mission_was_made_for(study):
     cfg, path = study
     mission = Mission.load(path)
     assert mission.orchard["rows"] == 2 and mission.orchard["overrides"] == SMALL
+    assert mission.fruit_radius_m == SPECIES["walnut"].fruit.radius_m  # the crop's size, for the count
     scene = make_scene(FlightOptions(mission=str(path)))
     block0 = build_block(cfg.orchard, block_seed(cfg.seed, 0))  # what the study planned on
     assert _trees(scene.orchard.trees) == _trees(block0.trees) == _trees(mission.trees)

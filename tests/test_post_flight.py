@@ -3,9 +3,13 @@ long flight never holds its images in memory); a log cut short (no chunk index) 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from actors.messages import CameraIntrinsics, Detections, Odometry, RgbFrame
+from actors.mission import CameraSettings, Mission, MissionTree
+from actors.reconstruction.count import DEFAULT_FRUIT_RADIUS_M, CountConfig, fruit_radius
 from actors.reconstruction.flight_log import load_flight_log
 from actors.reconstruction.post_flight import count_dir_for
 from actors.recorder.mcap_writer import McapLogWriter
@@ -14,10 +18,10 @@ from actors.recorder.views import ImageOptions
 INTR = CameraIntrinsics.from_fov(64, 48, 90.0)
 
 
-def _write(path, n=12, close=True):
+def _write(path, n=12, close=True, metadata=None):
     rng = np.random.default_rng(0)
     images = []
-    writer = McapLogWriter(path, chunk_s=0.25, images=ImageOptions("png"))
+    writer = McapLogWriter(path, chunk_s=0.25, images=ImageOptions("png"), metadata=metadata)
     for k in range(n):
         stamp = (k + 1) * 100_000_000
         img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
@@ -97,3 +101,18 @@ def test_a_closed_log_decodes_each_frame_once_in_one_pass(tmp_path, monkeypatch)
         (f.camera, f.stamp_ns) for f in some
     )
     assert len(decoded) == len(some)
+
+
+def test_the_count_takes_the_fruit_size_the_logged_mission_names(tmp_path):
+    cam = CameraSettings("left", 90.0, 65.0, 64, 48, 5.0, tuple(tuple(r) for r in np.eye(4)))
+    mission = Mission(
+        waypoints_m=np.array([[0.0, 0.0, 2.0], [4.0, 0.0, 2.0]]), height_m=2.0, rig="front", cameras=[cam],
+        trees=[MissionTree(0, 0, 0, (2.0, 2.0))], fruit_radius_m=0.035,
+    )  # fmt: skip
+    _write(tmp_path / "named.mcap", n=2, metadata={"mission": json.dumps(mission.to_dict())})
+    _write(tmp_path / "plain.mcap", n=2)
+    named, plain = load_flight_log(tmp_path / "named.mcap"), load_flight_log(tmp_path / "plain.mcap")
+    assert named.fruit_radius_m == 0.035 and plain.fruit_radius_m is None
+    assert fruit_radius(CountConfig(), named) == 0.035  # the mission's, as the demo counts its species
+    assert fruit_radius(CountConfig(), plain) == DEFAULT_FRUIT_RADIUS_M
+    assert fruit_radius(CountConfig(fruit_radius_m=0.05), named) == 0.05  # an explicit choice wins

@@ -31,6 +31,7 @@ from actors.tracker.bytetrack import ByteTrackConfig
 from actors.tracker.multi_camera import FRUIT_NESTED_SHARE, FRUIT_TRACKING, MultiCameraTracker, frame_rate_hz
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
+DEFAULT_FRUIT_RADIUS_M = 0.04  # a flight whose mission names no fruit size: an apple, a walnut
 
 
 class CountError(RuntimeError):
@@ -39,7 +40,9 @@ class CountError(RuntimeError):
 
 @dataclass(frozen=True)
 class CountConfig:
-    fruit_radius_m: float = 0.04  # typical fruit radius: sets the DBSCAN neighbourhood and the scoring gate
+    # typical fruit radius, the count's scale (depth prior, evidence, clustering); None: the one the
+    # flight's mission names, else DEFAULT_FRUIT_RADIUS_M
+    fruit_radius_m: float | None = None
     # DBSCAN neighbourhood in fruit radii: landmarks of one fruit lie up to about a radius apart (box
     # centres on its visible part stray from its centre), two fruit at least two radii (touching)
     eps_radii: float = 1.5
@@ -209,6 +212,12 @@ def _trees(
     return fruit_tree, per_tree
 
 
+def fruit_radius(cfg: CountConfig, flight: FlightData) -> float:
+    """The count's fruit radius: the configuration's, else the one the flight's mission names, else the
+    default."""
+    return cfg.fruit_radius_m or flight.fruit_radius_m or DEFAULT_FRUIT_RADIUS_M
+
+
 def count_flight(
     flight: FlightData,
     config: CountConfig | None = None,
@@ -218,6 +227,8 @@ def count_flight(
 ) -> CountResult:
     """The whole count. `detect` runs on the frames unless the flight recorded its detections."""
     cfg = config or CountConfig()
+    radius = fruit_radius(cfg, flight)
+    cfg = replace(cfg, fruit_radius_m=radius)
     if not flight.frames:
         raise CountError("the flight has no camera frames")
     if flight.detections is None and detect is None:
@@ -251,6 +262,7 @@ def count_flight(
     stats["track_keys"] = int(len({k for o in obs for k in o.keys}))
     stats["images"] = int(len(obs))
     stats["fruit_colour"] = fruit_px is not None  # whether views were also judged by their fruit pixels
+    stats["fruit_radius_m"] = radius
     stats["landmarks_not_counted"] = left_out  # by the first test of evidence.py each failed
     if passed.bands:  # the rows of each camera's frames the detector ran on (None: whole frames)
         stats["detector_rows"] = {cam: None if b is None else list(b) for cam, b in passed.bands.items()}

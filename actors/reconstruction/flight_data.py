@@ -100,6 +100,7 @@ class FlightData:
     odometry: list[Odometry]
     trees: list[TreeRef] = field(default_factory=list)
     detections: dict[tuple[str, int], Detections] | None = None  # (camera, stamp_ns) -> boxes, if recorded
+    fruit_radius_m: float | None = None  # the crop's typical fruit, if the mission flown names it
     # frames -> (frame, image) for each, in any order: a source that reads its frames faster together than
     # one by one (a log, in one pass) sets it; None: `FrameRef.image` per frame
     image_stream: Callable[[Sequence[FrameRef]], Iterator[tuple[FrameRef, np.ndarray]]] | None = field(

@@ -258,18 +258,20 @@ def load_flight_log(path: str | Path, trees: list[TreeRef] | None = None) -> Fli
             dets[(msg.camera, msg.stamp_ns)] = msg
         elif raw.type_name == _ODOMETRY and raw.topic != "/truth":
             odom.append(raw.decode())
+    mission = _recorded_mission(path, reader.metadata.get("canopy", {}))
     if trees is None:
-        trees = _recorded_trees(path, reader.metadata.get("canopy", {}))
+        trees = TreeRef.from_mission(mission) if mission is not None else []
     stream = _log_images(path, where) if indexed else None
-    return FlightData(cameras, frames, odom, list(trees), dets or None, image_stream=stream)
+    radius = mission.fruit_radius_m if mission is not None else None
+    return FlightData(cameras, frames, odom, list(trees), dets or None, radius, image_stream=stream)
 
 
-def _recorded_trees(path: Path, meta: dict[str, str]) -> list[TreeRef]:
-    """The tree table of the mission a log's metadata names (none: an empty table)."""
+def _recorded_mission(path: Path, meta: dict[str, str]) -> Mission | None:
+    """The mission a log's metadata names, if any."""
     if "mission" not in meta:
-        return []
+        return None
     try:
-        return TreeRef.from_mission(Mission.from_dict(json.loads(meta["mission"])))
+        return Mission.from_dict(json.loads(meta["mission"]))
     except (json.JSONDecodeError, MissionError) as exc:
         raise FlightFormatError(f"{path}: metadata canopy.mission: {exc}") from None
 

@@ -48,7 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"{DEFAULT_DEPTH_OF_VIEW_M:g} m, the simulated cameras')",
     )
     p.add_argument(
-        "--fruit-radius-m", type=positive_float, default=0.04, help="typical fruit radius (default 0.04 m)"
+        "--fruit-radius-m",
+        type=positive_float,
+        help="typical fruit radius, the count's scale (default: the one the mission names, else 0.04 m)",
     )
     p.add_argument(
         "--conf",
@@ -77,7 +79,7 @@ def _flight(args: argparse.Namespace):
 
     if not args.flight.exists():
         raise UsageError(f"flight {args.flight} does not exist")
-    if args.fruit_radius_m <= 0:
+    if args.fruit_radius_m is not None and args.fruit_radius_m <= 0:
         raise UsageError(f"--fruit-radius-m must be > 0, got {args.fruit_radius_m}")
     if args.conf is not None and not 0 <= args.conf <= 1:
         raise UsageError(f"--conf must be in [0, 1], got {args.conf}")
@@ -101,6 +103,7 @@ def _flight(args: argparse.Namespace):
         if why:
             raise UsageError(f"--mission {args.mission}: made for another orchard: {why}")
         flight.trees = trees
+        flight.fruit_radius_m = mission.fruit_radius_m or flight.fruit_radius_m
     return flight, mission
 
 
