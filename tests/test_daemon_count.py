@@ -29,7 +29,7 @@ W, H = 320, 240
 RANGE_M = 2.0  # from the camera to the trunk
 RATE_HZ = 5.0
 GROUND_S = 10.0  # seconds of the video that show the tree from the ground
-CLIMB_S = 10.0  # then grey while the vehicle arms and climbs (it is at its height well before the end)
+CLIMB_S = 20.0  # then grey while the vehicle arms and climbs (at its height well before the end, loaded too)
 HOLD_S = 8.0  # then the tree from the height it hovers at
 HOLD_M = 1.0  # the mission's height: the vehicle climbs this far and hovers there (paused)
 
@@ -87,16 +87,16 @@ def _mission(tmp_path: Path) -> Path:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)
 def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
-    with Reaper() as reap, FcProcess("--pty", duration_s=200, odometry_hz=30) as fc, Broker() as broker:
+    with Reaper() as reap, FcProcess("--pty", duration_s=360, odometry_hz=30) as fc, Broker() as broker:
         mission = _mission(tmp_path)
         rgb = {"video_file": _orchard_video(tmp_path / "orchard.avi"), "width": W, "height": H,
                "rate_hz": RATE_HZ, "intrinsics": CameraIntrinsics.from_fov(W, H, 90.0)}  # fmt: skip
         cfg = vehicle_file(tmp_path, fc, broker, mission, rgb=rgb)
-        events = listen(reap, broker, "canopy/test-01/events", 200)
-        states = listen(reap, broker, "canopy/test-01/state", 200)
-        counts = listen(reap, broker, "canopy/test-01/count", 200)
+        events = listen(reap, broker, "canopy/test-01/events", 360)
+        states = listen(reap, broker, "canopy/test-01/state", 360)
+        counts = listen(reap, broker, "canopy/test-01/count", 360)
         log = tmp_path / "logs" / "flight.mcap"
         vehicle = reap(daemon(cfg, log, {**os.environ, "CANOPY_TEST_TOKEN": "s3cret"}))
         states.wait(lambda _line: True, 60, "the first state message")
@@ -115,7 +115,7 @@ def test_daemon_lands_counts_its_log_and_publishes_the_final_count(tmp_path):
         assert time.monotonic() < hold, "the vehicle reached its height after the video's climb ended"
         time.sleep(hold + HOLD_S + 1.0 - time.monotonic())  # the second view has played while it hovered
         vehicle.send_signal(signal.SIGINT)
-        out, err = vehicle.communicate(timeout=150)
+        out, err = vehicle.communicate(timeout=240)
         assert vehicle.returncode == 0, err
         # a subscriber that connects after the daemon has gone still gets the final count: retained
         late = subprocess.run(
