@@ -6,7 +6,7 @@ exception: the kernels have no error paths).
 workspace included. They are built without numba's runtime (`_nrt=False`, the option numba uses for its
 own hot helpers), so that passing and indexing arrays costs no reference counting: with it, a lookup in
 the pyramid cache took 200 ns, nearly all of it in atomic increments and decrements of the arrays it
-touched. `allocating` is for the few that build arrays of a size only they know (the near-field grid).
+touched. Arrays whose size only a kernel knows (the near-field grid) get room enough from their caller.
 """
 
 from __future__ import annotations
@@ -20,11 +20,6 @@ _BUILT: list = []  # every kernel's dispatcher, for `cache_stats`
 def kernel(fn):
     """Compile a non-allocating kernel."""
     return _keep(numba.njit(_nrt=False, **_COMMON)(fn))
-
-
-def allocating(fn):
-    """Compile a kernel that allocates its outputs."""
-    return _keep(numba.njit(**_COMMON)(fn))
 
 
 def _keep(dispatcher):
