@@ -366,6 +366,13 @@ def _prepare(
 
 
 @kernel
+def _valid_depth(d, invalid_depth_m):
+    """A pixel's depth, or invalid_depth_m where it is non-finite or not positive (branch-free: the
+    loops calling it vectorise)."""
+    return d if (d > 0) & (d < np.inf) else invalid_depth_m
+
+
+@kernel
 def _image(depth, invalid_depth_m, exact, by_v, row):
     """The min tables (`_min_tables`) of the depth image, non-finite and non-positive pixels replaced
     (invalid_depth_m >= 0), as float32 rounded towards the camera (nothing to round if `exact`: a
@@ -376,16 +383,14 @@ def _image(depth, invalid_depth_m, exact, by_v, row):
         row[u] = 0.0
     for v in range(h):
         for u in range(w):
-            d = depth[v, u]
-            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            d = _valid_depth(depth[v, u], invalid_depth_m)
             by_v[0, v, u] = np.float32(d)
             row[u] = d if d > row[u] else row[u]  # each column's deepest
     # rounded down: a float32 above its depth (positive) steps to the next float32 below it
     bits = by_v[0].view(np.int32)
     for v in range(0 if exact else h):
         for u in range(w):
-            d = depth[v, u]
-            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            d = _valid_depth(depth[v, u], invalid_depth_m)
             bits[v, u] -= np.int32(by_v[0, v, u] > d)
     _min_tables(by_v)
     deepest = 0.0
@@ -403,14 +408,12 @@ def _backproject_into(depth, invalid_depth_m, fx, fy, cx, cy, max_depth_m, out):
     for v in range(h):
         near = 0  # counted first (a loop that vectorises): most rows have no pixel this near
         for u in range(w):
-            d = depth[v, u]
-            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            d = _valid_depth(depth[v, u], invalid_depth_m)
             near += (d > 0) & (d <= max_depth_m)
         if near == 0:
             continue
         for u in range(w):
-            d = depth[v, u]
-            d = d if (d > 0) & (d < np.inf) else invalid_depth_m
+            d = _valid_depth(depth[v, u], invalid_depth_m)
             if d > 0 and d <= max_depth_m:
                 out[i, 0] = (u - cx) / fx * d
                 out[i, 1] = (v - cy) / fy * d
