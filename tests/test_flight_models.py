@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -159,3 +162,13 @@ def test_a_flight_budget_adds_its_phases():
     assert b.phases["mission"][0] == pytest.approx(mission_t)
     assert b.energy_wh == pytest.approx(sum(e for _, e in b.phases.values()))
     assert b.landing_fraction == pytest.approx(1 - b.energy_wh / 15.0)
+
+
+def test_a_fit_records_its_commands_without_the_machines_work_directory(tmp_path):
+    from canopy.commands.battery_fit import in_work
+
+    work = tmp_path / "fit"
+    command = f"canopy fly --out {work}/hover --orchard {work}/orchard.npz --speed 1"
+    assert in_work(command, work) == "canopy fly --out WORK/hover --orchard WORK/orchard.npz --speed 1"
+    shipped = json.loads((Path(__file__).parents[1] / "configs" / "battery_fit.json").read_text())
+    assert "/tmp" not in json.dumps(shipped["source"]) and "--work WORK" in shipped["source"]["command"]

@@ -43,6 +43,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
+WORK = "WORK"
+
+
+def in_work(command: str, work: Path) -> str:
+    """`command` with the work directory named WORK: the fit records what was run, not where."""
+    return command.replace(str(work), WORK)
+
+
 def main(args: argparse.Namespace) -> int:
     check_output_dir(args.work, "--work")
     check_output_file(args.out, "--out")
@@ -86,15 +94,20 @@ def main(args: argparse.Namespace) -> int:
         summary = fly_in_child(work / name, argv, work / f"{name}.log")
         if summary["collided"] or not (summary["mission_complete"] or name == "hover"):
             raise JobFailed(f"test flight {name} did not complete its mission; see {work / name}/paths.png")
-        commands.append({"flight": name, "command": (work / name / "command.txt").read_text().strip()})
+        command = (work / name / "command.txt").read_text().strip()
+        commands.append({"flight": name, "command": in_work(command, work)})
         with np.load(work / name / "flown.npz") as trail:
             flown = {k: trail[k] for k in ("t_ns", "position_m", "velocity_mps")}
         points = mission.waypoints_m if name != "hover" else np.zeros((1, 3))
         records.append(flight_record(name, summary, points, args.height, flown))
     speeds = ",".join(f"{v:g}" for v in args.speeds)
     source = {
-        "command": f"canopy battery-fit --work {work} --out {args.out} --speeds {speeds} "
-        f"--hover {args.hover:g} --battery-wh {args.battery_wh:g} --height {args.height:g}",
+        "command": in_work(
+            f"canopy battery-fit --work {work} --out {args.out} --speeds {speeds} "
+            f"--hover {args.hover:g} --battery-wh {args.battery_wh:g} --height {args.height:g}",
+            work,
+        ),
+        "work": f"{WORK} in the commands: the --work directory, a scratch folder of the machine that fitted",
         "flights": commands,
         "note": "fitted from simulated flights' summaries and flown.npz; sim/battery.py is not read",
     }  # fmt: skip
