@@ -57,6 +57,13 @@ class PoseTrack:
         self.t, self.p, self.rot = self.t[keep], self.p[keep], self.rot[np.flatnonzero(keep)]
         self._slerp = Slerp(self.t.astype(np.float64), self.rot) if len(self.t) > 1 else None
 
+    def shifted(self, offsets_m: np.ndarray) -> PoseTrack:
+        """The same track with `offsets_m` (one (3,) per sample, in stamp order) added to its positions."""
+        out = object.__new__(PoseTrack)
+        out.t, out.rot, out._slerp = self.t, self.rot, self._slerp
+        out.p = self.p + np.asarray(offsets_m, np.float64).reshape(self.p.shape)
+        return out
+
     def covers(self, stamp_ns: int, slack_ns: int = 0) -> bool:
         return self.t[0] - slack_ns <= stamp_ns <= self.t[-1] + slack_ns
 

@@ -37,8 +37,8 @@ def depth_for(mission, default_m: float | None = None) -> float | dict[str, floa
 def score_count(result, truth, max_depth_m, odometry_est, tree_ids) -> dict:
     """The fair score of a `CountResult`: levels, band, world and aligned matching, each error's cause.
 
-    `odometry_est`: the poses counting used (the flight's); with the truth's own poses the map is also
-    scored after the trajectory alignment. `tree_ids`: the mission's trees.
+    `odometry_est`: the poses counting used (`result.odometry`: the flight's, corrected); with the
+    truth's own poses the map is also scored after the trajectory alignment. `tree_ids`: the mission's trees.
     """
     from actors.reconstruction.score import PipelineTrace, score_flight
 

@@ -14,12 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from actors.messages import Detections, Tracks
+from actors.messages import Detections, Odometry, Tracks
+from actors.poses import PoseTrack
 from actors.reconstruction.assign import assign_trees
 from actors.reconstruction.cluster import Clusters, cluster_landmarks
 from actors.reconstruction.evidence import fruit_evidence
 from actors.reconstruction.flight_data import FlightData
 from actors.reconstruction.frame_pass import frame_pass
+from actors.reconstruction.refine_positions import OffsetCurve, PositionRefinementConfig, refine_positions
 from actors.reconstruction.triangulate import (
     FrameObservations,
     Landmarks,
@@ -58,6 +60,8 @@ class CountConfig:
     # path. The colour test needs the images (`fruit_colour`); without them it passes.
     max_position_sigma_radii: float = 0.5
     fruit_colour: bool = True
+    # the estimator's positions corrected from the fruit the first pass placed (refine_positions.py)
+    positions: PositionRefinementConfig = field(default_factory=PositionRefinementConfig)
     tree_max_distance_m: float | None = None  # fruit further from every trunk count as tree -1
     pose_slack_ns: int = 50_000_000  # frames this far outside the odometry's span still get a pose
 
@@ -77,6 +81,8 @@ class CountResult:
     # what the stages saw, per (camera, stamp): the boxes tracked, and the confirmed tracks' boxes
     detections: dict[tuple[str, int], Detections] = field(default_factory=dict)
     tracks: dict[tuple[str, int], Tracks] = field(default_factory=dict)
+    # the poses the fruit were placed with: the flight's odometry, its positions corrected
+    odometry: list[Odometry] = field(default_factory=list)
 
     def summary(self) -> dict:
         return {
@@ -131,10 +137,11 @@ def frame_observations(
     use_poses: bool,
     slack_ns: int = 0,
     fruit_px: dict[tuple[str, int], np.ndarray] | None = None,
+    poses: PoseTrack | None = None,
 ) -> list[FrameObservations]:
-    """COLMAP images: one per frame with tracked boxes (and a pose when `use_poses`), with each box's
-    fruit pixels where `fruit_px` has them."""
-    pose_track = flight.poses() if use_poses else None
+    """COLMAP images: one per frame with tracked boxes (and a pose when `use_poses`: from `poses`, else
+    the flight's odometry), with each box's fruit pixels where `fruit_px` has them."""
+    pose_track = (poses or flight.poses()) if use_poses else None
     out = []
     for f in flight.frames:
         t = tracks.get((f.camera, f.stamp_ns))
@@ -156,7 +163,7 @@ def frame_observations(
         px = None if fruit_px is None else fruit_px.get((f.camera, f.stamp_ns))
         out.append(
             FrameObservations(
-                f"{f.camera}/{f.stamp_ns}.png", f.camera, cam_from_world, keys, uv, size, wh, px
+                f"{f.camera}/{f.stamp_ns}.png", f.camera, cam_from_world, keys, uv, size, wh, px, f.stamp_ns
             )
         )
     return out
@@ -168,17 +175,38 @@ def _triangulate(
     fruit_px: dict[tuple[str, int], np.ndarray] | None,
     cfg: CountConfig,
     workdir: str | Path | None,
-) -> tuple[list[FrameObservations], Landmarks]:
-    """Landmarks from the tracks: with the recorded poses if there are any, else COLMAP's own map."""
+) -> tuple[list[FrameObservations], Landmarks, list[Odometry]]:
+    """Landmarks from the tracks, and the poses they were placed with: the recorded poses, their
+    positions corrected from the fruit placed in each round before (refine_positions.py); without
+    odometry, COLMAP's own map."""
     intrinsics = {n: c.intrinsics for n, c in flight.cameras.items()}
-    if flight.has_poses:
-        obs = frame_observations(flight, tracks, True, cfg.pose_slack_ns, fruit_px)
-        tri = replace(cfg.triangulation, fruit_radius_m=cfg.fruit_radius_m)  # the depth prior's radius
-        return obs, triangulate_known_poses(obs, intrinsics, tri)
-    if workdir is None:
-        raise CountError("a flight without odometry needs a work directory for COLMAP's database")
-    obs = frame_observations(flight, tracks, False)
-    return obs, map_without_poses(obs, intrinsics, workdir, cfg.triangulation)
+    if not flight.has_poses:
+        if workdir is None:
+            raise CountError("a flight without odometry needs a work directory for COLMAP's database")
+        obs = frame_observations(flight, tracks, False)
+        return obs, map_without_poses(obs, intrinsics, workdir, cfg.triangulation), []
+    tri = replace(cfg.triangulation, fruit_radius_m=cfg.fruit_radius_m)  # the depth prior's radius
+    track = flight.poses()
+    stamps = np.array([f.stamp_ns for f in flight.frames], np.int64)
+    curve = OffsetCurve.zero(int(stamps.min()), int(stamps.max()), cfg.positions.knot_s)
+    rounds = []
+    for k in range(cfg.positions.rounds + 1):
+        poses = track.shifted(curve.at(track.t)) if k else track
+        obs = frame_observations(flight, tracks, True, cfg.pose_slack_ns, fruit_px, poses)
+        landmarks = triangulate_known_poses(obs, intrinsics, tri)
+        if k == cfg.positions.rounds or not len(landmarks):
+            break
+        placed = fruit_evidence(landmarks, cfg.fruit_radius_m, cfg.max_position_sigma_radii).counted
+        curve, fit = refine_positions(
+            obs, landmarks, placed, intrinsics, curve, cfg.positions, cfg.fruit_radius_m
+        )
+        rounds.append(fit)
+        if not fit["fitted"]:
+            break
+    landmarks.stats["position_refinement"] = rounds
+    offsets = curve.at(np.array([o.stamp_ns for o in flight.odometry], np.int64))
+    odometry = [replace(o, position_m=np.asarray(o.position_m) + d) for o, d in zip(flight.odometry, offsets)]
+    return obs, landmarks, odometry
 
 
 def _fruit(landmarks: Landmarks, cfg: CountConfig) -> tuple[Clusters, dict[str, int]]:
@@ -247,7 +275,7 @@ def count_flight(
 
     t2 = time.perf_counter()
     progress("triangulation", 0, 1)
-    obs, landmarks = _triangulate(flight, tracks, fruit_px, cfg, workdir)
+    obs, landmarks, odometry = _triangulate(flight, tracks, fruit_px, cfg, workdir)
     timings["triangulation"] = time.perf_counter() - t2
     progress("triangulation", 1, 1)
 
@@ -279,4 +307,5 @@ def count_flight(
         stats=stats,
         detections=detections,
         tracks=tracks,
+        odometry=odometry,
     )

@@ -88,6 +88,7 @@ class FrameObservations:
     box_size_px: np.ndarray  # (K,) mean of box width and height
     box_wh_px: np.ndarray | None = None  # (K, 2) box width and height (None: box_size_px for both)
     fruit_px: np.ndarray | None = None  # (K,) fruit area in pixels of each box (None: pixels not read)
+    stamp_ns: int = 0  # when the frame was taken
 
 
 @dataclass
