@@ -89,7 +89,8 @@ def refine_positions(
     """The offset curve that best fits the `used` landmarks' views, and what the fit did.
 
     `frames` carry poses that already include `curve` (the previous round's), so the fit starts from it
-    and its priors weigh the whole offset, not this round's change."""
+    and its priors weigh the whole offset, not this round's change. Frames without a pose are ignored."""
+    frames = [f for f in frames if f.cam_from_world is not None]
     used = np.asarray(used, bool) & (np.asarray(landmarks.n_obs) >= cfg.min_views)
     which = {key: j for j, li in enumerate(np.flatnonzero(used)) for key in landmarks.merged_keys[li]}
     n_pts = int(used.sum())
@@ -97,7 +98,7 @@ def refine_positions(
     fi, lj, uvn, fx = [], [], [], []
     for i, f in enumerate(frames):
         hits = [(idx, which[k]) for idx, k in enumerate(f.keys) if k in which]
-        if not hits or f.cam_from_world is None:
+        if not hits:
             continue
         intr = cameras[f.camera]
         idx, pt = np.array([h[0] for h in hits]), np.array([h[1] for h in hits])
