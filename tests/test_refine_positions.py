@@ -24,9 +24,15 @@ def _drift(t: np.ndarray, size_m: float) -> np.ndarray:
     )
 
 
-def _scene(drift_m: float, seed: int = 0):
+RADIUS_M = 0.035
+
+
+def _scene(drift_m: float, seed: int = 0, cut_share: float = 0.0):
     """Fruit 1.2-2 m to the side of a 5 m pass at 1 m/s and 15 Hz; the frames posed with the true
-    path plus a drift of `drift_m`; the landmarks where the true fruit are, 2 cm off."""
+    path plus a drift of `drift_m`; the landmarks where the true fruit are, 2 cm off. Boxes are the
+    whole fruit's image, except that in `cut_share` of the views a leaf in front hides the half of the
+    fruit nearer the camera's axis: the box is half as wide, its centre a quarter of the fruit's image
+    further out."""
     rng = np.random.default_rng(seed)
     pts = np.column_stack([rng.uniform(-0.5, 5.5, 80), rng.uniform(1.2, 2.0, 80), rng.uniform(0.6, 2.4, 80)])
     t = np.arange(0, 5.0, 1 / 15)
@@ -41,13 +47,18 @@ def _scene(drift_m: float, seed: int = 0):
         uv = uv[:2].T + rng.normal(0, 0.2, (len(seen), 2))
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
         seen, uv = seen[inside], uv[inside]
+        across = 2 * RADIUS_M * INTR.fx / cam[seen, 2]
+        wh = np.stack([across, across], 1)
+        cut = rng.random(len(seen)) < cut_share
+        wh[cut, 0] /= 2
+        uv[cut, 0] += np.sign(pts[seen[cut], 0] - c[0]) * across[cut] / 4  # the leaf nearer than the fruit
         cam_from_world = np.eye(4)
         cam_from_world[:3, :3] = CAM_FROM_BODY_ROT
         cam_from_world[:3, 3] = -CAM_FROM_BODY_ROT @ e
         keys = tuple(("cam", int(j)) for j in seen)
         frames.append(
             FrameObservations(
-                f"cam/{s}.png", "cam", cam_from_world, keys, uv, np.full(len(seen), 20.0), stamp_ns=int(s)
+                f"cam/{s}.png", "cam", cam_from_world, keys, uv, wh.mean(1), wh, stamp_ns=int(s)
             )
         )
     views = np.zeros(len(pts), np.int64)
@@ -65,11 +76,10 @@ def _scene(drift_m: float, seed: int = 0):
     return frames, lm, stamps, centres, estimated
 
 
-def _refined_error(frames, lm, stamps, centres, estimated, used=None):
-    cfg = PositionRefinementConfig()
+def _refined_error(frames, lm, stamps, centres, estimated, used=None, cfg=PositionRefinementConfig()):
     curve = OffsetCurve.zero(int(stamps[0]), int(stamps[-1]), cfg.knot_s)
     used = np.ones(len(lm), bool) if used is None else used
-    curve, fit = refine_positions(frames, lm, used, {"cam": INTR}, curve, cfg, 0.035)
+    curve, fit = refine_positions(frames, lm, used, {"cam": INTR}, curve, cfg, RADIUS_M)
     err = estimated + curve.at(stamps) - centres
     return err - err.mean(0), fit  # a shift of the whole path and map together is no error of the fit
 
@@ -89,6 +99,17 @@ def test_a_true_path_stays_where_it_is():
     err, fit = _refined_error(frames, lm, stamps, centres, estimated)
     assert fit["fitted"]
     assert np.abs(err).max() < 0.004
+
+
+def test_views_of_part_of_a_fruit_do_not_bend_a_true_path():
+    frames, lm, stamps, centres, estimated = _scene(0.0, cut_share=0.3)
+    err, _ = _refined_error(frames, lm, stamps, centres, estimated)
+    assert np.abs(err).max() < 0.004
+    # the same views, cut ones and all, bend it: the test sees what the filter keeps out
+    err, _ = _refined_error(
+        frames, lm, stamps, centres, estimated, cfg=PositionRefinementConfig(min_whole_share=0.1)
+    )
+    assert np.abs(err).max() > 0.004
 
 
 def test_without_landmarks_to_use_the_path_is_left_alone():
