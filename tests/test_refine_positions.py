@@ -76,7 +76,8 @@ def _scene(drift_m: float, seed: int = 0, cut_share: float = 0.0):
     return frames, lm, stamps, centres, estimated
 
 
-def _refined_error(frames, lm, stamps, centres, estimated, used=None, cfg=PositionRefinementConfig()):
+def _refined_error(frames, lm, stamps, centres, estimated, used=None, cfg=None):
+    cfg = cfg or PositionRefinementConfig()
     curve = OffsetCurve.zero(int(stamps[0]), int(stamps[-1]), cfg.knot_s)
     used = np.ones(len(lm), bool) if used is None else used
     curve, fit = refine_positions(frames, lm, used, {"cam": INTR}, curve, cfg, RADIUS_M)
@@ -102,14 +103,13 @@ def test_a_true_path_stays_where_it_is():
 
 
 def test_views_of_part_of_a_fruit_do_not_bend_a_true_path():
-    frames, lm, stamps, centres, estimated = _scene(0.0, cut_share=0.3)
+    frames, lm, stamps, centres, estimated = _scene(0.0, cut_share=0.6)
     err, _ = _refined_error(frames, lm, stamps, centres, estimated)
     assert np.abs(err).max() < 0.004
-    # the same views, cut ones and all, bend it: the test sees what the filter keeps out
-    err, _ = _refined_error(
-        frames, lm, stamps, centres, estimated, cfg=PositionRefinementConfig(min_whole_share=0.1)
-    )
-    assert np.abs(err).max() > 0.004
+    # the same views, cut ones and all, bend it twice as far: the test sees what the filter keeps out
+    every = PositionRefinementConfig(min_whole_share=0.1)
+    bent, _ = _refined_error(frames, lm, stamps, centres, estimated, cfg=every)
+    assert np.abs(bent).max() > 2 * np.abs(err).max()
 
 
 def test_without_landmarks_to_use_the_path_is_left_alone():
