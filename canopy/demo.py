@@ -415,7 +415,7 @@ def count(
 
     # Scoring, after the count, against the truth counting never saw.
     depth = depth_for(mission)
-    scored = score_count(result, truth, depth, result.odometry, [t.tree_id for t in flight.trees])
+    scored = score_count(result, truth, depth, [t.tree_id for t in flight.trees])
     extra = {"flight": str(log), "detector": detector, "fruit_radius_m": radius, "score": scored}
     paths = write_outputs(result, out / count_dir, flight, extra)
     summary = json.loads(paths["count"].read_text())

@@ -34,11 +34,11 @@ def depth_for(mission, default_m: float | None = None) -> float | dict[str, floa
     return float(default_m if default_m is not None else DEFAULT_DEPTH_OF_VIEW_M)
 
 
-def score_count(result, truth, max_depth_m, odometry_est, tree_ids) -> dict:
+def score_count(result, truth, max_depth_m, tree_ids) -> dict:
     """The fair score of a `CountResult`: levels, band, world and aligned matching, each error's cause.
 
-    `odometry_est`: the poses counting used (`result.odometry`: the flight's, corrected); with the
-    truth's own poses the map is also scored after the trajectory alignment. `tree_ids`: the mission's trees.
+    The map is also scored after aligning the poses it was placed with (`result.odometry`: the flight's,
+    corrected) to the truth's own. `tree_ids`: the mission's trees.
     """
     from actors.reconstruction.score import PipelineTrace, score_flight
 
@@ -49,7 +49,7 @@ def score_count(result, truth, max_depth_m, odometry_est, tree_ids) -> dict:
         truth.frames,
         truth.table,
         max_depth_m,
-        odometry_est,
+        result.odometry,
         truth.odometry,
         trace,
         list(tree_ids),

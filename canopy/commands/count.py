@@ -186,7 +186,7 @@ def main(args: argparse.Namespace) -> int:
     if truth is not None:
         depth = depth_for(mission, args.depth_of_view)
         trees = [t.tree_id for t in flight.trees]
-        extra["score"] = score_count(result, truth, depth, result.odometry, trees)
+        extra["score"] = score_count(result, truth, depth, trees)
     paths = write_outputs(result, args.out, flight, extra)
     summary = json.loads(paths["count"].read_text())
     line = f"{summary['count']} fruit on {len(flight.trees)} trees from {summary['frames']} frames"
