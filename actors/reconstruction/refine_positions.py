@@ -73,8 +73,12 @@ class OffsetCurve:
         return lo, u - lo
 
     def at(self, stamps_ns: np.ndarray) -> np.ndarray:
-        lo, a = self._weights(stamps_ns)
-        return (1 - a)[:, None] * self.knots_m[lo] + a[:, None] * self.knots_m[lo + 1]
+        return _blend(self.knots_m, *self._weights(stamps_ns))
+
+
+def _blend(knots: np.ndarray, lo: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Each stamp's offset: knot `lo` and the next, weighted `1 - a` and `a`."""
+    return (1 - a)[:, None] * knots[lo] + a[:, None] * knots[lo + 1]
 
 
 def refine_positions(
@@ -123,7 +127,7 @@ def refine_positions(
     centre = np.array([-f.cam_from_world[:3, :3].T @ f.cam_from_world[:3, 3] for f in frames])
     stamps = np.array([f.stamp_ns for f in frames], np.int64)
     lo, a = curve._weights(stamps)
-    centre = centre - curve.at(stamps)  # the estimator's own centres
+    centre = centre - _blend(curve.knots_m, lo, a)  # the estimator's own centres
     k = len(curve.knots_m)
     nk = 3 * k
     n_obs = len(fi)
@@ -131,8 +135,7 @@ def refine_positions(
     def residuals(x: np.ndarray) -> np.ndarray:
         c = x[:nk].reshape(k, 3)
         pts = x[nk:].reshape(n_pts, 3)
-        off = (1 - a)[:, None] * c[lo] + a[:, None] * c[lo + 1]
-        cam = np.einsum("nij,nj->ni", rot[fi], pts[lj] - centre[fi] - off[fi])
+        cam = np.einsum("nij,nj->ni", rot[fi], pts[lj] - centre[fi] - _blend(c, lo, a)[fi])
         z = np.where(np.abs(cam[:, 2]) > 1e-6, cam[:, 2], 1e-6)
         r = (cam[:, :2] / z[:, None] - uvn) * fx[:, None]
         return np.concatenate(
